@@ -1,0 +1,31 @@
+# SeqWM-JAX: the two set-up commands are `make install`, then `make train TASK=gate` or `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+TASK   ?= gate
+PRESET ?= default
+ARGS   ?=
+
+.PHONY: install train test bench lint clean
+
+install:
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+
+train:
+	$(PY) -m seqwm_jax.train --task $(TASK) --preset $(PRESET) $(ARGS)
+
+# CPU-only and tiny: CI runs exactly this on 2 cores.
+test:
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadfile tests
+
+bench:
+	$(PY) -m experiments.bench.envs
+	$(PY) -m experiments.bench.planner
+
+lint:
+	$(PY) -m ruff check seqwm_jax envs_mjx experiments tests
+
+clean:
+	rm -rf .pytest_cache .ruff_cache build dist *.egg-info

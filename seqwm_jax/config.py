@@ -1,0 +1,296 @@
+"""Typed, frozen configuration for SeqWM-JAX.
+
+Every option is a field of a frozen dataclass with a docstring; the dataclasses are the CLI
+(``python -m seqwm_jax.train --help``, via tyro) and are static (hashable) arguments of the
+jitted functions, so no dict config ever reaches traced code. Bad values raise ``ValueError``
+naming the field.
+
+Defaults are the paper's (App. B, Tables 1-2); ``preset("smoke")`` shrinks everything so that a
+2-core CPU trains a task in about a minute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+MessageMode = Literal["seq", "dec", "cen"]
+PlannerMode = Literal["sequential", "blocking_free"]
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) <= 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be > 0, got {getattr(obj, name)!r}")
+
+
+def _non_negative(obj: Any, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) < 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be >= 0, got {getattr(obj, name)!r}")
+
+
+def _in_unit_interval(obj: Any, *names: str, closed_right: bool = True) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        ok = 0.0 <= v <= 1.0 if closed_right else 0.0 <= v < 1.0
+        if not ok:
+            raise ValueError(f"{type(obj).__name__}.{name} must lie in [0, 1], got {v!r}")
+
+
+def _one_of(obj: Any, name: str, choices: tuple[str, ...]) -> None:
+    v = getattr(obj, name)
+    if v not in choices:
+        raise ValueError(f"{type(obj).__name__}.{name} must be one of {choices}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """Sizes of the agent-wise world model (paper Eq. 2; TD-MPC2 layers)."""
+
+    latent_dim: int = 512
+    """d_z: size of each agent's latent state z^i (SimNorm-ed)."""
+    mlp_dim: int = 512
+    """Width of every hidden layer (encoder, dynamics, reward, critic, actor)."""
+    num_enc_layers: int = 2
+    """Hidden layers of the encoder E^i."""
+    simnorm_dim: int = 8
+    """Group size of SimNorm on latents; latent_dim must be a multiple of it."""
+    num_q: int = 5
+    """Critic ensemble heads per agent; TD targets use the min of 2 random heads."""
+    num_bins: int = 101
+    """Bins of the two-hot discrete regression of reward and Q (in symlog space)."""
+    vmin: float = -10.0
+    """Lower edge of the two-hot support, in symlog space."""
+    vmax: float = 10.0
+    """Upper edge of the two-hot support, in symlog space."""
+    dropout: float = 0.01
+    """Dropout on the critic's first layer (train time only)."""
+    log_std_min: float = -10.0
+    """Lower clamp of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper clamp of the actor's log standard deviation."""
+    message_mode: MessageMode = "seq"
+    """'seq': predecessors' predicted (z', a) (SeqWM); 'dec': no message (DecWM ablation);
+    'cen': every agent's current (z, a) (centralised baseline)."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q")
+        if self.latent_dim % self.simnorm_dim:
+            raise ValueError(
+                f"WorldModelConfig.latent_dim ({self.latent_dim}) must be a multiple of "
+                f"simnorm_dim ({self.simnorm_dim})"
+            )
+        if self.num_q < 2:
+            raise ValueError(f"WorldModelConfig.num_q must be >= 2, got {self.num_q}")
+        if self.num_bins < 2:
+            raise ValueError(f"WorldModelConfig.num_bins must be >= 2, got {self.num_bins}")
+        if not self.vmin < self.vmax:
+            raise ValueError(f"WorldModelConfig.vmin ({self.vmin}) must be < vmax ({self.vmax})")
+        _in_unit_interval(self, "dropout", closed_right=False)
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError("WorldModelConfig.log_std_min must be < log_std_max")
+        _one_of(self, "message_mode", ("seq", "dec", "cen"))
+
+
+@dataclass(frozen=True)
+class UpdateConfig:
+    """Losses and optimisation of one sequential update (paper Eq. 3-5, App. B Table 2)."""
+
+    batch_size: int = 1000
+    """Sub-trajectories per gradient update."""
+    horizon: int = 3
+    """H: latent rollout length of the consistency/reward/Q losses."""
+    lr: float = 5e-4
+    """Adam learning rate."""
+    enc_lr_scale: float = 0.3
+    """Encoder learning rate = lr * enc_lr_scale."""
+    grad_clip: float = 20.0
+    """Global-norm gradient clip per agent."""
+    rho: float = 0.5
+    """Temporal weight rho^t of the rollout losses."""
+    consistency_coef: float = 20.0
+    """c_dyn: latent consistency loss weight."""
+    reward_coef: float = 0.1
+    """c_rew: reward soft cross-entropy weight."""
+    value_coef: float = 0.1
+    """c_q: Q soft cross-entropy weight."""
+    entropy_coef: float = 1e-4
+    """alpha: actor entropy coefficient (HASAC, Eq. 5)."""
+    tau: float = 0.01
+    """Polyak rate of the target critics."""
+    discount: float | None = None
+    """gamma; None derives it from the episode length as TD-MPC2 does."""
+    n_step: int = 1
+    """n of the n-step TD target (1 = one-step bootstrap); see docs/DECISIONS.md."""
+    comm_drop_prob: float = 0.0
+    """Training-time probability of dropping each message slot (MAE-style masking)."""
+    random_order: bool = True
+    """Draw a random agent permutation per batch (paper: 'randomly permute the order')."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "batch_size", "horizon", "lr", "grad_clip", "n_step")
+        _non_negative(self, "enc_lr_scale", "consistency_coef", "reward_coef", "value_coef",
+                      "entropy_coef")
+        _in_unit_interval(self, "rho", "tau")
+        _in_unit_interval(self, "comm_drop_prob")
+        if self.discount is not None and not 0.0 < self.discount <= 1.0:
+            raise ValueError(f"UpdateConfig.discount must lie in (0, 1], got {self.discount!r}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Sequential MPPI planner (paper §4.2, App. A, Table 1)."""
+
+    horizon: int = 3
+    """H: planning horizon (steps)."""
+    iterations: int = 6
+    """K: MPPI iterations per agent and control step."""
+    num_samples: int = 512
+    """N_p: Gaussian action sequences per iteration."""
+    num_pi_trajs: int = 24
+    """N_a: action sequences rolled out from the actor."""
+    num_elites: int = 64
+    """M: elites kept per iteration."""
+    temperature: float = 0.5
+    """tau of the elite weights exp(tau (V - max V)) (Eq. 8)."""
+    min_std: float = 0.05
+    """Lower clip of the sampling standard deviation."""
+    max_std: float = 2.0
+    """Upper clip (and initial value) of the sampling standard deviation."""
+    cutoff_ratio: float | None = 0.2
+    """f_c/f_s of the first-order Butterworth noise filter (App. A.2); None disables it."""
+    kl_threshold: float | None = None
+    """eta of the KL early stop; None runs all K iterations."""
+    mode: PlannerMode = "sequential"
+    """'sequential' (agents plan in order) or 'blocking_free' (all at once from caches)."""
+    exec_drop_prob: float = 0.0
+    """Per-step, per-link probability that a predecessor's message is lost at execution."""
+    use_cache: bool = True
+    """On a lost message use the predecessor's cached trajectory shifted by one step
+    (communication cache, §4.2); False leaves the slot empty."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "horizon", "iterations", "num_samples", "num_elites", "temperature",
+                  "min_std", "max_std")
+        _non_negative(self, "num_pi_trajs")
+        if self.num_elites > self.num_samples + self.num_pi_trajs:
+            raise ValueError(
+                f"PlannerConfig.num_elites ({self.num_elites}) must be <= num_samples + "
+                f"num_pi_trajs ({self.num_samples + self.num_pi_trajs})"
+            )
+        if self.min_std > self.max_std:
+            raise ValueError("PlannerConfig.min_std must be <= max_std")
+        if self.cutoff_ratio is not None and not 0.0 < self.cutoff_ratio < 0.5:
+            raise ValueError(
+                f"PlannerConfig.cutoff_ratio must lie in (0, 0.5) (below Nyquist) or be None, "
+                f"got {self.cutoff_ratio!r}"
+            )
+        if self.kl_threshold is not None and self.kl_threshold < 0:
+            raise ValueError(f"PlannerConfig.kl_threshold must be >= 0 or None, got "
+                             f"{self.kl_threshold!r}")
+        _one_of(self, "mode", ("sequential", "blocking_free"))
+        _in_unit_interval(self, "exec_drop_prob")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The data-collection / training schedule (TD-MPC2 style, vectorised)."""
+
+    num_envs: int = 32
+    """Environments stepped in parallel (vmapped) by the planner."""
+    steps_per_iter: int = 10
+    """Control steps per environment collected in one jitted iteration."""
+    total_env_steps: int = 1_000_000
+    """Team env steps to collect (summed over environments)."""
+    seed_steps: int = 5_000
+    """Random-action team steps collected before learning starts (>= one episode per env)."""
+    utd_ratio: float = 0.1
+    """Gradient updates per collected team step (updates per iter = utd * num_envs * steps)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in team transitions."""
+    eval_every: int = 50_000
+    """Evaluate every this many env steps."""
+    eval_episodes: int = 16
+    """Parallel evaluation episodes (planner mean actions, fixed agent order)."""
+    checkpoint_every: int = 100_000
+    """Checkpoint every this many env steps (and at the end)."""
+    log_dir: str = "runs"
+    """Root of runs/<task>/<timestamp>/."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "num_envs", "steps_per_iter", "total_env_steps", "buffer_size",
+                  "eval_every", "eval_episodes", "checkpoint_every")
+        _non_negative(self, "seed_steps", "utd_ratio")
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything one SeqWM run needs."""
+
+    task: str = "gate"
+    """Environment name (see envs_mjx.TASKS)."""
+    seed: int = 0
+    """Root PRNG seed."""
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    update: UpdateConfig = field(default_factory=UpdateConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Task option overrides as (name, value) pairs, passed to envs_mjx.make."""
+
+    def __post_init__(self) -> None:
+        if not self.task:
+            raise ValueError("Config.task must name a task")
+
+
+def _smoke() -> Config:
+    model = WorldModelConfig(latent_dim=32, mlp_dim=64, num_enc_layers=1, num_q=2, num_bins=21)
+    update = UpdateConfig(batch_size=64, horizon=3, lr=3e-3)
+    planner = PlannerConfig(horizon=3, iterations=3, num_samples=64, num_pi_trajs=8,
+                            num_elites=16)
+    train = TrainConfig(num_envs=8, steps_per_iter=10, total_env_steps=6_000, seed_steps=800,
+                        utd_ratio=0.25, buffer_size=20_000, eval_every=2_000, eval_episodes=8,
+                        checkpoint_every=2_000)
+    return Config(model=model, update=update, planner=planner, train=train)
+
+
+PRESETS = {"default": Config, "smoke": _smoke}
+
+
+def preset(name: str, **overrides: Any) -> Config:
+    """Returns a named preset, with top-level fields replaced by ``overrides``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(PRESETS)}")
+    return replace(PRESETS[name](), **overrides)
+
+
+def replace(obj: Any, **overrides: Any) -> Any:
+    """``dataclasses.replace`` that names a misspelled field in its ``ValueError``.
+
+    Nested fields take dotted names: ``replace(cfg, **{"planner.iterations": 2})``.
+    """
+    direct: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    valid = {f.name for f in dataclasses.fields(obj)}
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        if head not in valid:
+            raise ValueError(
+                f"unknown option {key!r} for {type(obj).__name__}; valid: {sorted(valid)}"
+            )
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[head] = value
+    for head, sub in nested.items():
+        direct[head] = replace(direct.get(head, getattr(obj, head)), **sub)
+    return dataclasses.replace(obj, **direct)
+
+
+def discount_from_episode_length(episode_length: int, denom: float = 5.0,
+                                 gamma_min: float = 0.95, gamma_max: float = 0.995) -> float:
+    """TD-MPC2's heuristic: gamma = (T/denom - 1) / (T/denom), clipped to [min, max]."""
+    frac = episode_length / denom
+    return float(min(max((frac - 1.0) / frac, gamma_min), gamma_max))
