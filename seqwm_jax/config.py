@@ -54,7 +54,7 @@ class WorldModelConfig:
     mlp_dim: int = 512
     """Width of every hidden layer (encoder, dynamics, reward, critic, actor)."""
     num_enc_layers: int = 2
-    """Hidden layers of the encoder E^i."""
+    """Layers of the encoder E^i (the last maps to the latent), as in TD-MPC2."""
     simnorm_dim: int = 8
     """Group size of SimNorm on latents; latent_dim must be a multiple of it."""
     num_q: int = 5

@@ -1,0 +1,108 @@
+"""Pure math helpers (TD-MPC2 style): explicit arguments, never a config object.
+
+Shapes use ``...`` for any leading batch dimensions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+
+def symlog(x: jax.Array) -> jax.Array:
+    """sign(x) * log(1 + |x|), elementwise."""
+    return jnp.sign(x) * jnp.log1p(jnp.abs(x))
+
+
+def symexp(x: jax.Array) -> jax.Array:
+    """Inverse of :func:`symlog`: sign(x) * (exp(|x|) - 1)."""
+    return jnp.sign(x) * jnp.expm1(jnp.abs(x))
+
+
+def bin_centers(num_bins: int, vmin: float, vmax: float) -> jax.Array:
+    """The ``num_bins`` equally spaced support points in symlog space, ``(num_bins,)``."""
+    return jnp.linspace(vmin, vmax, num_bins)
+
+
+def two_hot(x: jax.Array, num_bins: int, vmin: float, vmax: float) -> jax.Array:
+    """Two-hot encoding of ``symlog(x)`` over the support: ``(...,) -> (..., num_bins)``.
+
+    The mass is split between the two neighbouring bins so that the expectation over the
+    bin centres recovers ``symlog(x)`` exactly (values outside the support are clipped).
+    """
+    y = jnp.clip(symlog(x), vmin, vmax)
+    width = (vmax - vmin) / (num_bins - 1)
+    pos = (y - vmin) / width
+    lower = jnp.clip(jnp.floor(pos), 0, num_bins - 2)
+    upper_weight = pos - lower
+    lower_i = lower.astype(jnp.int32)
+    return (jax.nn.one_hot(lower_i, num_bins) * (1.0 - upper_weight)[..., None]
+            + jax.nn.one_hot(lower_i + 1, num_bins) * upper_weight[..., None])
+
+
+def two_hot_inv(logits: jax.Array, num_bins: int, vmin: float, vmax: float) -> jax.Array:
+    """Expected value of a discrete regression head: ``(..., num_bins) -> (...,)``.
+
+    Softmax over bins, expectation over the symlog-space centres, then ``symexp``.
+    """
+    probs = jax.nn.softmax(logits, axis=-1)
+    return symexp(jnp.sum(probs * bin_centers(num_bins, vmin, vmax), axis=-1))
+
+
+def soft_ce(logits: jax.Array, target: jax.Array, num_bins: int, vmin: float,
+            vmax: float) -> jax.Array:
+    """Cross-entropy between ``logits`` (..., num_bins) and the two-hot of ``target`` (...,)."""
+    log_probs = jax.nn.log_softmax(logits, axis=-1)
+    return -jnp.sum(two_hot(target, num_bins, vmin, vmax) * log_probs, axis=-1)
+
+
+def simnorm(x: jax.Array, group_size: int) -> jax.Array:
+    """Simplicial normalisation: softmax within consecutive groups of ``group_size`` features."""
+    shape = x.shape
+    x = x.reshape(*shape[:-1], shape[-1] // group_size, group_size)
+    return jax.nn.softmax(x, axis=-1).reshape(shape)
+
+
+def gaussian_log_prob(eps: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-density of ``mu + eps * exp(log_std)`` under N(mu, std^2), summed over the last axis."""
+    residual = -0.5 * jnp.square(eps) - log_std
+    return jnp.sum(residual, axis=-1) - 0.5 * math.log(2 * math.pi) * eps.shape[-1]
+
+
+def tanh_squash(mu: jax.Array, action: jax.Array,
+                log_prob: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Squashes a Gaussian sample into [-1, 1] and applies the tanh change of variables."""
+    mu, action = jnp.tanh(mu), jnp.tanh(action)
+    log_prob = log_prob - jnp.sum(jnp.log(jax.nn.relu(1.0 - jnp.square(action)) + 1e-6), axis=-1)
+    return mu, action, log_prob
+
+
+def butterworth_beta(cutoff_ratio: float) -> float:
+    """Pole of the first-order Butterworth low-pass after the bilinear transform (App. A.2, Eq. 10).
+
+    ``beta = (1 - tan(pi f_c/f_s)) / (1 + tan(pi f_c/f_s))``.
+    """
+    t = math.tan(math.pi * cutoff_ratio)
+    return (1.0 - t) / (1.0 + t)
+
+
+def lowpass_filter(x: jax.Array, beta: float, axis: int = 0) -> jax.Array:
+    """First-order Butterworth low-pass along ``axis`` (App. A.2, Eq. 10).
+
+    ``y[h] = (1 - beta)/2 * (x[h] + x[h-1]) - beta * y[h-1]`` with ``x[-1] = y[-1] = 0``
+    would shrink the first sample; instead the filter starts at rest on the first sample
+    (``x[-1] = x[0]``, ``y[-1] = x[0]``), the steady state of a constant input, so the gain
+    at DC is exactly 1 from the first step on.
+    """
+    x = jnp.moveaxis(x, axis, 0)
+    c = 0.5 * (1.0 - beta)
+
+    def step(carry, x_h):
+        x_prev, y_prev = carry
+        y = c * (x_h + x_prev) - beta * y_prev
+        return (x_h, y), y
+
+    _, y = jax.lax.scan(step, (x[0], x[0]), x)
+    return jnp.moveaxis(y, 0, axis)

@@ -1,0 +1,156 @@
+"""Agent-wise latent world model (paper §4.1, Eq. 2).
+
+Each agent ``i`` owns an encoder E^i, dynamics D^i, reward R^i, critic ensemble Q^i and actor
+π^i with no parameter sharing. :class:`WorldModel` holds the (static, hashable) module
+definitions and exposes TD-MPC2-like methods that take *one agent's* parameters explicitly.
+Team parameters are the per-agent trees stacked on a leading agent axis (:meth:`init_team`);
+``jax.tree.map(lambda x: x[i], team)`` (or a ``lax.scan`` over agents) selects agent ``i``.
+
+The message ``e`` enters every module but the encoder as the flattened vector of
+:func:`seqwm_jax.message.as_input`, shape ``(..., n (d_z + A + 1))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from seqwm_jax import math
+from seqwm_jax.config import WorldModelConfig
+from seqwm_jax.message import message_size
+from seqwm_jax.networks import MLP, Ensemble, concat
+
+Params = dict[str, Any]
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What the agent needs to know of an environment (per-agent sizes)."""
+
+    num_agents: int
+    obs_size: int
+    action_size: int
+    episode_length: int
+
+    @classmethod
+    def from_env(cls, env: Any) -> EnvSpec:
+        return cls(env.num_agents, env.obs_size, env.action_size, env.episode_length)
+
+
+@dataclass(frozen=True)
+class WorldModel:
+    """One agent's world model; hashable, so it can be a static argument of ``jax.jit``."""
+
+    cfg: WorldModelConfig
+    spec: EnvSpec
+
+    # ----------------------------------------------------------------- modules
+    @property
+    def msg_size(self) -> int:
+        return message_size(self.spec.num_agents, self.cfg.latent_dim, self.spec.action_size)
+
+    def _hidden(self, layers: int = 2) -> tuple[int, ...]:
+        return (self.cfg.mlp_dim,) * layers
+
+    @property
+    def _encoder(self) -> MLP:
+        return MLP(self._hidden(self.cfg.num_enc_layers - 1), self.cfg.latent_dim, "simnorm",
+                   simnorm_dim=self.cfg.simnorm_dim)
+
+    @property
+    def _dynamics(self) -> MLP:
+        return MLP(self._hidden(), self.cfg.latent_dim, "simnorm",
+                   simnorm_dim=self.cfg.simnorm_dim)
+
+    @property
+    def _reward(self) -> MLP:
+        return MLP(self._hidden(), self.cfg.num_bins, zero_out=True)
+
+    @property
+    def _critic(self) -> Ensemble:
+        return Ensemble(self.cfg.num_q, self._hidden(), self.cfg.num_bins,
+                        dropout=self.cfg.dropout)
+
+    @property
+    def _actor(self) -> MLP:
+        return MLP(self._hidden(), 2 * self.spec.action_size)
+
+    # -------------------------------------------------------------------- init
+    def init(self, key: jax.Array) -> Params:
+        """One agent's parameters: ``{encoder, dynamics, reward, critic, actor}``."""
+        d_z, a_dim = self.cfg.latent_dim, self.spec.action_size
+        obs = jnp.zeros((1, self.spec.obs_size))
+        z, a, e = jnp.zeros((1, d_z)), jnp.zeros((1, a_dim)), jnp.zeros((1, self.msg_size))
+        keys = jax.random.split(key, 5)
+        return {
+            "encoder": self._encoder.init(keys[0], obs)["params"],
+            "dynamics": self._dynamics.init(keys[1], concat(z, a, e))["params"],
+            "reward": self._reward.init(keys[2], concat(z, a, e))["params"],
+            "critic": self._critic.init(keys[3], concat(z, a, e))["params"],
+            "actor": self._actor.init(keys[4], concat(z, e))["params"],
+        }
+
+    def init_team(self, key: jax.Array) -> Params:
+        """All agents' parameters, independently initialised, stacked on a leading axis (n,)."""
+        return jax.vmap(self.init)(jax.random.split(key, self.spec.num_agents))
+
+    # ----------------------------------------------------------------- methods
+    def encode(self, p: Params, obs: jax.Array) -> jax.Array:
+        """z = E(o): ``(..., O) -> (..., d_z)``."""
+        return self._encoder.apply({"params": p["encoder"]}, obs)
+
+    def next(self, p: Params, z: jax.Array, a: jax.Array, e: jax.Array) -> jax.Array:
+        """ẑ' = D(z, a, e): ``(..., d_z), (..., A), (..., M) -> (..., d_z)``."""
+        return self._dynamics.apply({"params": p["dynamics"]}, concat(z, a, e))
+
+    def reward(self, p: Params, z: jax.Array, a: jax.Array, e: jax.Array) -> jax.Array:
+        """Reward logits R(z, a, e): ``-> (..., num_bins)``; see :meth:`to_scalar`."""
+        return self._reward.apply({"params": p["reward"]}, concat(z, a, e))
+
+    def Q(self, critic: Params, z: jax.Array, a: jax.Array, e: jax.Array,
+          dropout_key: jax.Array | None = None) -> jax.Array:  # noqa: N802
+        """Critic logits of every head: ``-> (num_q, ..., num_bins)``.
+
+        Takes the critic's parameters (online ``p["critic"]`` or the Polyak target) so that
+        both share one method; ``dropout_key`` switches the first-layer dropout on.
+        """
+        train = dropout_key is not None
+        rngs = {"dropout": dropout_key} if train else {}
+        return self._critic.apply({"params": critic}, concat(z, a, e), train, rngs=rngs)
+
+    def q_value(self, critic: Params, z: jax.Array, a: jax.Array, e: jax.Array,
+                key: jax.Array, reduce: str = "avg") -> jax.Array:
+        """Scalar Q from two random heads, averaged ('avg', planning/actor) or min ('min',
+        TD targets) as in TD-MPC2: ``-> (...,)``."""
+        heads = jax.random.choice(key, self.cfg.num_q, (2,), replace=False)
+        q = self.to_scalar(self.Q(critic, z, a, e)[heads])
+        return jnp.min(q, axis=0) if reduce == "min" else jnp.mean(q, axis=0)
+
+    def pi(self, p: Params, z: jax.Array, e: jax.Array,
+           key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Tanh-Gaussian actor: a ~ π(·|z, e), ``-> (..., A)`` and info (mean, log_prob,
+        entropy estimate ``-log_prob``)."""
+        out = self._actor.apply({"params": p["actor"]}, concat(z, e))
+        mu, log_std = jnp.split(out, 2, axis=-1)
+        lo, hi = self.cfg.log_std_min, self.cfg.log_std_max
+        log_std = lo + 0.5 * (hi - lo) * (jnp.tanh(log_std) + 1.0)
+        eps = jax.random.normal(key, mu.shape)
+        log_prob = math.gaussian_log_prob(eps, log_std)
+        mean, action, log_prob = math.tanh_squash(mu, mu + eps * jnp.exp(log_std), log_prob)
+        return action, {"mean": mean, "log_prob": log_prob, "log_std": log_std}
+
+    def to_scalar(self, logits: jax.Array) -> jax.Array:
+        """Discrete-regression logits ``(..., num_bins)`` to values ``(...,)`` (two-hot inverse)."""
+        return math.two_hot_inv(logits, self.cfg.num_bins, self.cfg.vmin, self.cfg.vmax)
+
+    def soft_ce(self, logits: jax.Array, target: jax.Array) -> jax.Array:
+        """Soft cross-entropy against two-hot(symlog(target)): ``-> (...,)``."""
+        return math.soft_ce(logits, target, self.cfg.num_bins, self.cfg.vmin, self.cfg.vmax)
+
+
+def agent_params(team: Params, i: jax.Array | int) -> Params:
+    """Agent ``i``'s slice of stacked team parameters (``i`` may be traced)."""
+    return jax.tree.map(lambda x: x[i], team)
