@@ -11,6 +11,7 @@ Defaults are the paper's (App. B, Tables 1-2); ``preset("smoke")`` shrinks every
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -214,6 +215,8 @@ class TrainConfig:
     """Evaluate every this many env steps."""
     eval_episodes: int = 16
     """Parallel evaluation episodes (planner mean actions, fixed agent order)."""
+    pretrain_updates: int = 1_000
+    """Gradient updates on the seed data before planner-driven collection starts."""
     checkpoint_every: int = 100_000
     """Checkpoint every this many env steps (and at the end)."""
     log_dir: str = "runs"
@@ -222,7 +225,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         _positive(self, "num_envs", "steps_per_iter", "total_env_steps", "buffer_size",
                   "eval_every", "eval_episodes", "checkpoint_every")
-        _non_negative(self, "seed_steps", "utd_ratio")
+        _non_negative(self, "seed_steps", "utd_ratio", "pretrain_updates")
 
 
 @dataclass(frozen=True)
@@ -237,12 +240,31 @@ class Config:
     update: UpdateConfig = field(default_factory=UpdateConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    env_overrides: tuple[tuple[str, Any], ...] = ()
-    """Task option overrides as (name, value) pairs, passed to envs_mjx.make."""
+    env_options: tuple[str, ...] = ()
+    """Task option overrides as NAME=VALUE strings (Python literals), passed to envs_mjx.make."""
 
     def __post_init__(self) -> None:
         if not self.task:
             raise ValueError("Config.task must name a task")
+        env_overrides(self)  # validates the NAME=VALUE syntax early
+
+    def with_(self, **overrides: Any) -> Config:
+        """A copy with (dotted) fields replaced; see :func:`replace`."""
+        return replace(self, **overrides)
+
+
+def env_overrides(cfg: Config) -> dict[str, Any]:
+    """Parses ``cfg.env_options`` (``NAME=VALUE``) into keyword overrides for envs_mjx.make."""
+    out: dict[str, Any] = {}
+    for item in cfg.env_options:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"Config.env_options entries must be NAME=VALUE, got {item!r}")
+        try:
+            out[name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[name] = value  # a bare string such as a mode name
+    return out
 
 
 def _smoke() -> Config:
@@ -252,7 +274,7 @@ def _smoke() -> Config:
                             num_elites=16)
     train = TrainConfig(num_envs=8, steps_per_iter=10, total_env_steps=6_000, seed_steps=800,
                         utd_ratio=0.25, buffer_size=20_000, eval_every=2_000, eval_episodes=8,
-                        checkpoint_every=2_000)
+                        pretrain_updates=100, checkpoint_every=2_000)
     return Config(model=model, update=update, planner=planner, train=train)
 
 

@@ -1,0 +1,98 @@
+"""Orbax checkpoints of everything a run needs to resume (no pickle).
+
+A checkpoint is one orbax step directory under ``<run_dir>/checkpoints/<env_step>/`` holding the
+training-state pytree (parameters, target critics, optimizer states, replay buffer, env and
+planner states, PRNG keys as raw key data, counters) and a JSON ``meta`` item (counters and the
+config). Orbax writes each step to a temporary directory and renames it when complete, so a run
+killed mid-save leaves the previous checkpoint intact and no half-written one is ever restored.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, corrupt, or does not match the run that loads it."""
+
+
+def _manager(run_dir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "checkpoints")),
+                                 options=options)
+
+
+def save(run_dir: str, step: int, state: Any, meta: dict[str, Any]) -> None:
+    """Saves ``state`` (a pytree of arrays) and JSON ``meta`` as checkpoint ``step``; blocks."""
+    mgr = _manager(run_dir)
+    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                           meta=ocp.args.JsonSave(meta)), force=True)
+    mgr.wait_until_finished()
+    mgr.close()
+
+
+def latest_step(run_dir: str) -> int | None:
+    """The newest complete checkpoint step in ``run_dir``, or None."""
+    if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
+        return None
+    mgr = _manager(run_dir)
+    step = mgr.latest_step()
+    mgr.close()
+    return step
+
+
+def _check_matches(path: str, stored: Any, target: Any) -> None:
+    """Raises :class:`CheckpointError` naming the first leaf whose structure/shape/dtype differ."""
+    stored_leaves = dict(jax.tree_util.tree_flatten_with_path(stored)[0])
+    target_leaves = dict(jax.tree_util.tree_flatten_with_path(target)[0])
+    fmt = jax.tree_util.keystr
+    if not stored_leaves:
+        raise CheckpointError(f"checkpoint {path} has no readable state (corrupt metadata?)")
+    missing = set(map(fmt, target_leaves)) - set(map(fmt, stored_leaves))
+    extra = set(map(fmt, stored_leaves)) - set(map(fmt, target_leaves))
+    if missing or extra:
+        raise CheckpointError(
+            f"checkpoint {path} does not match this run: missing {sorted(missing)[:5]}, "
+            f"unexpected {sorted(extra)[:5]}")
+    stored_by_name = {fmt(k): v for k, v in stored_leaves.items()}
+    for key, want in target_leaves.items():
+        got = stored_by_name[fmt(key)]
+        got_shape, want_shape = tuple(got.shape), tuple(np.shape(want))
+        if got_shape != want_shape or np.dtype(got.dtype) != np.dtype(want.dtype):
+            raise CheckpointError(
+                f"checkpoint {path} does not match this run at {fmt(key)}: stored "
+                f"{got_shape} {got.dtype}, expected {want_shape} {want.dtype} "
+                "(different config or task?)")
+
+
+def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
+    """Restores checkpoint ``step`` (default: latest) into the structure of ``target``.
+
+    Raises :class:`CheckpointError` naming the directory and the mismatch when the checkpoint
+    is absent, unreadable, or shaped differently from ``target``.
+    """
+    step = latest_step(run_dir) if step is None else step
+    if step is None:
+        raise CheckpointError(f"no checkpoint found under {os.path.join(run_dir, 'checkpoints')}")
+    mgr = _manager(run_dir)
+    path = os.path.join(run_dir, "checkpoints", str(step))
+    try:
+        stored = ocp.StandardCheckpointer().metadata(os.path.join(path, "state")).item_metadata
+        stored = stored.tree if hasattr(stored, "tree") else stored
+    except Exception as err:  # orbax raises many types for unreadable metadata
+        mgr.close()
+        raise CheckpointError(f"checkpoint {path} is unreadable: {err}") from err
+    _check_matches(path, stored, target)
+    try:
+        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                                        meta=ocp.args.JsonRestore()))
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {err}") from err
+    finally:
+        mgr.close()
+    return out.state, dict(out.meta)

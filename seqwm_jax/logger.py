@@ -1,0 +1,99 @@
+"""Host-side logging: progress bar, CSV, TensorBoard and the learning-curve PNG.
+
+Files under the run directory: ``metrics.csv`` (every iteration), ``eval.csv`` (evaluations),
+``events.*`` (TensorBoard), ``learning_curve.png`` (redrawn at each evaluation).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+
+from tqdm import tqdm
+
+
+class CsvLog:
+    """Appends rows to a CSV whose columns are fixed by the first row written (or the file)."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.columns: list[str] | None = None
+        if os.path.exists(path) and os.path.getsize(path) > 0:
+            with open(path) as f:
+                self.columns = next(csv.reader(f))
+
+    def write(self, row: dict[str, float]) -> None:
+        new = self.columns is None
+        if new:
+            self.columns = list(row)
+        with open(self.path, "a", newline="") as f:
+            writer = csv.DictWriter(f, self.columns, extrasaction="ignore")
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+
+def read_csv(path: str) -> list[dict[str, float]]:
+    with open(path) as f:
+        return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
+
+
+def plot_learning_curve(eval_csv: str, out_png: str, title: str = "") -> None:
+    """Success rate and return vs env steps from ``eval.csv``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_csv(eval_csv)
+    steps = [r["env_steps"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for ax, key, label in zip(axes, ("eval/success", "eval/return"), ("success rate", "return"),
+                              strict=True):
+        ax.plot(steps, [r.get(key, float("nan")) for r in rows], marker="o")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+
+
+class Logger:
+    """Progress bar with env steps, success, return, steps/s and ETA; CSV + TensorBoard."""
+
+    def __init__(self, run_dir: str, total_env_steps: int, progress: bool = True):
+        from tensorboardX import SummaryWriter
+
+        self.run_dir = run_dir
+        self.metrics = CsvLog(os.path.join(run_dir, "metrics.csv"))
+        self.evals = CsvLog(os.path.join(run_dir, "eval.csv"))
+        self.tb = SummaryWriter(run_dir)
+        self.bar = tqdm(total=total_env_steps, unit="step", dynamic_ncols=True,
+                        disable=not progress, smoothing=0.1)
+        self.last_eval: dict[str, float] = {}
+        self.start = time.time()
+
+    def log(self, env_steps: int, scalars: dict[str, float]) -> None:
+        row = {"env_steps": env_steps, "time_s": time.time() - self.start, **scalars}
+        self.metrics.write(row)
+        for key, value in scalars.items():
+            self.tb.add_scalar(key, value, env_steps)
+        if any(k.startswith("eval/") for k in scalars):
+            self.last_eval = {k: v for k, v in scalars.items() if k.startswith("eval/")}
+            self.evals.write({"env_steps": env_steps, "time_s": row["time_s"], **self.last_eval})
+            plot_learning_curve(self.evals.path, os.path.join(self.run_dir, "learning_curve.png"),
+                                title=os.path.basename(os.path.dirname(self.run_dir)))
+        self.bar.update(env_steps - self.bar.n)
+        self.bar.set_postfix({
+            "success": f"{self.last_eval.get('eval/success', float('nan')):.2f}",
+            "return": f"{self.last_eval.get('eval/return', float('nan')):.1f}",
+            "sps": f"{scalars.get('steps_per_s', 0.0):.0f}",
+        })
+
+    def close(self) -> None:
+        self.bar.close()
+        self.tb.close()
