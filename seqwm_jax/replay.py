@@ -1,0 +1,118 @@
+"""Device replay buffer: a ring of synchronous env streams, sampled as sub-trajectories.
+
+Layout: every array is ``(L, E, ...)`` — ``L`` rows of time for each of ``E`` parallel
+environments, written one chunk of rows at a time (all envs step together). Each row is one team
+transition ``(o_t, a_t, r_t, term_t, end_t, o'_t)`` where ``o'_t`` is the *true* next observation
+(the env's ``info["final_obs"]``), so an episode's last transition never points at a reset
+observation. A sub-trajectory of ``T`` transitions starting at row ``r`` is valid when its rows
+are written, consecutive in time (it does not run over the write head) and no episode ends
+before its last transition; sampling is uniform over all valid (row, env) starts.
+
+The env axis ``E`` is the natural axis to shard over devices.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from seqwm_jax.types import Batch
+
+
+@struct.dataclass
+class Transitions:
+    """A chunk of ``S`` rows of transitions for ``E`` envs (time-major)."""
+
+    obs: jax.Array  # (S, E, n, O)
+    action: jax.Array  # (S, E, n, A)
+    reward: jax.Array  # (S, E)
+    terminated: jax.Array  # (S, E) 1 on a true termination
+    end: jax.Array  # (S, E) 1 where the episode ended (termination or time-out)
+    next_obs: jax.Array  # (S, E, n, O) true next observation
+
+
+@struct.dataclass
+class ReplayBuffer:
+    """Ring-buffer storage plus its write head; ``filled`` rows (<= L) hold data."""
+
+    data: Transitions  # arrays of shape (L, E, ...)
+    head: jax.Array  # () int32, next row to write
+    filled: jax.Array  # () int32, rows written so far, capped at L
+
+    @property
+    def rows(self) -> int:
+        return self.data.reward.shape[0]
+
+    @property
+    def num_envs(self) -> int:
+        return self.data.reward.shape[1]
+
+
+def buffer_rows(capacity: int, num_envs: int, chunk: int) -> int:
+    """Rows ``L`` for ``capacity`` transitions over ``num_envs`` envs, a multiple of ``chunk``
+    so that a chunk never wraps around the ring (at least two chunks)."""
+    rows = max(capacity // num_envs, 2 * chunk)
+    return rows - rows % chunk
+
+
+def init(rows: int, num_envs: int, num_agents: int, obs_size: int,
+         action_size: int) -> ReplayBuffer:
+    """An empty buffer of ``rows x num_envs`` transitions (float32 storage)."""
+    def zeros(*shape: int) -> jax.Array:
+        return jnp.zeros((rows, num_envs, *shape), jnp.float32)
+
+    data = Transitions(
+        obs=zeros(num_agents, obs_size), action=zeros(num_agents, action_size),
+        reward=zeros(), terminated=zeros(), end=zeros(), next_obs=zeros(num_agents, obs_size),
+    )
+    return ReplayBuffer(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def insert(buffer: ReplayBuffer, chunk: Transitions) -> ReplayBuffer:
+    """Writes ``chunk`` (S rows) at the head. ``S`` must divide ``L`` (see :func:`buffer_rows`)."""
+    size = chunk.reward.shape[0]
+    if buffer.rows % size:
+        raise ValueError(f"chunk of {size} rows does not divide the buffer's {buffer.rows} rows")
+    data = jax.tree.map(
+        lambda store, new: jax.lax.dynamic_update_slice_in_dim(store, new.astype(store.dtype),
+                                                               buffer.head, axis=0),
+        buffer.data, chunk)
+    return ReplayBuffer(data, (buffer.head + size) % buffer.rows,
+                        jnp.minimum(buffer.filled + size, buffer.rows))
+
+
+def valid_starts(buffer: ReplayBuffer, length: int) -> jax.Array:
+    """``(L, E)`` mask of rows that start a valid sub-trajectory of ``length`` transitions."""
+    rows = buffer.rows
+    oldest = (buffer.head - buffer.filled) % rows
+    age = (jnp.arange(rows) - oldest) % rows  # chronological position of each row
+    written = (age + length <= buffer.filled)[:, None]
+    # An episode may end only at the window's last transition.
+    ends_inside = jnp.zeros_like(buffer.data.end, dtype=bool)
+    for offset in range(length - 1):  # static, small (horizon + n_step - 2)
+        ends_inside |= jnp.roll(buffer.data.end, -offset, axis=0) > 0
+    return written & ~ends_inside
+
+
+def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int, length: int) -> Batch:
+    """Samples ``batch_size`` sub-trajectories of ``length`` transitions, uniformly over the
+    valid starts, as a time-major :class:`~seqwm_jax.types.Batch`:
+    obs ``(length+1, B, n, O)``, action ``(length, B, n, A)``, reward/terminated ``(length, B)``.
+
+    The caller must ensure a valid start exists (the trainer seeds the buffer with at least
+    one full window per env first); with none, the draw falls back to uniform over all rows.
+    """
+    mask = valid_starts(buffer, length).reshape(-1)
+    mask = jnp.where(mask.any(), mask, True).astype(jnp.float32)
+    # Inverse-CDF draw: O(L E + B log(L E)), unlike a categorical's O(B L E) Gumbel noise.
+    cdf = jnp.cumsum(mask)
+    u = jax.random.uniform(key, (batch_size,)) * cdf[-1]
+    flat = jnp.clip(jnp.searchsorted(cdf, u, side="right"), 0, mask.shape[0] - 1)
+    start, env = flat // buffer.num_envs, flat % buffer.num_envs
+    rows = (start[None, :] + jnp.arange(length)[:, None]) % buffer.rows  # (T, B)
+    take = lambda x: x[rows, env[None, :]]  # noqa: E731  (T, B, ...)
+    d = buffer.data
+    obs = jnp.concatenate([take(d.obs), take(d.next_obs)[-1:]], axis=0)
+    return Batch(obs=obs, action=take(d.action), reward=take(d.reward),
+                 terminated=take(d.terminated))
