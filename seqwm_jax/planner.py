@@ -1,0 +1,661 @@
+"""Sequential MPPI planner (paper §4.2, App. A) as one jitted library function.
+
+:func:`plan` is a pure function of (world model, planner config, team parameters, planner state,
+one team's observations ``(n, O)``, key, discount) returning ``(actions (n, A), new state,
+info)``. It jits (``world_model``, ``cfg`` and ``train`` are static) and works under
+``jax.vmap`` over teams.
+
+Per agent (TD-MPC2-style MPPI, App. A.1 S2-S5):
+
+* ``N_p`` sequences ``clip(μ + σ · LP(ε), -1, 1)``, ``ε ~ N(0, I)`` filtered in time by the
+  first-order Butterworth low-pass of App. A.2 (Eq. 10), plus ``N_a`` actor rollouts computed
+  once per agent and control step;
+* each rolled out through the agent's own model conditioned on its predecessors' message at
+  every horizon step, valued by Eq. 6: ``Σ_h γ^h R̂_h + γ^H Q̂(ẑ_H, π(ẑ_H, e_H), e_H)``;
+* top-``M`` elites, weights ``exp(τ (V − max V))``, μ and σ from the weighted elites (Eq. 8),
+  σ clipped to ``[min_std, max_std]``; ``K`` iterations in a ``lax.while_loop`` with the KL
+  early stop ``KL(N^{k+1} ‖ N^k) < η`` (a converged plan is frozen explicitly, so batched and
+  single-team calls agree).
+
+Across agents (§4.2, App. A.1 S1, A.3): in ``'sequential'`` mode a ``lax.scan`` over the agent
+order; each agent reads its predecessors' fresh broadcasts (or, for a link dropped at
+execution, the predecessor's cached trajectory shifted one step) and then broadcasts its own
+final mean rolled through its model. In ``'blocking_free'`` mode every agent plans at once
+(``vmap`` over the stacked parameters) from the predecessors' shifted caches.
+
+Efficiency: inside one agent's plan the message ``e_h`` (and at ``h = 0`` the latent ``z_0``)
+is the same for every sample, so for a :class:`~seqwm_jax.world_model.WorldModel` its
+contribution to each module's first layer is computed once per control step and folded into
+that layer's bias ("shared-input folding"); the per-sample matmuls then only see ``(z, a)``
+(``a`` alone at ``h = 0``) and only the two sampled Q heads are evaluated. Any other object
+with WorldModel's public methods (``encode``, ``next``, ``reward``, ``to_scalar``, ``pi``,
+``q_value``, and ``cfg.latent_dim`` / ``spec``) is planned with through those methods directly.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from seqwm_jax import math as sm
+from seqwm_jax.config import PlannerConfig
+from seqwm_jax.message import Message, as_input
+from seqwm_jax.networks import concat
+from seqwm_jax.world_model import WorldModel
+
+Params = Any
+_EMPTY = np.zeros((0,), np.float32)  # a zero-width network input (a folded-away operand)
+
+
+# --------------------------------------------------------------------------- state and info
+@struct.dataclass
+class PlannerState:
+    """What the planner carries between control steps of one team (index = agent id).
+
+    mean:         (n, H, A)      each agent's last final plan mean μ^i (warm start, shifted).
+    cache_latent: (n, H+1, d_z)  last broadcast predicted latents ẑ^j_{t+h+1}, h = 0..H.
+    cache_action: (n, H+1, A)    last broadcast actions a^j_{t+h}, h = 0..H.
+    cache_valid:  (n,)           1 once agent j has broadcast since the last reset.
+    """
+
+    mean: jax.Array
+    cache_latent: jax.Array
+    cache_action: jax.Array
+    cache_valid: jax.Array
+
+
+@struct.dataclass
+class PlanInfo:
+    """Diagnostics of one planning step (index = agent id; links are ``[receiver, sender]``).
+
+    broadcast_latent: (n, H+1, d_z) each agent's broadcast ẑ^i_{h+1} (final mean rolled
+                      through its model; step H from the actor's mean action).
+    broadcast_action: (n, H+1, A)   each agent's broadcast a^i_h (μ^i_h, then π mean at H).
+    iterations:       (n,) int32    MPPI iterations used (≤ K; fewer after a KL early stop).
+    kl:               (n,)          KL(N^{k+1} ‖ N^k) of the last iteration performed.
+    elite_value_mean: (n,)          mean value of the last iteration's M elites.
+    elite_value_max:  (n,)          best value of the last iteration's M elites.
+    std:              (n, H, A)     final sampling standard deviation σ.
+    received:         (n, n)        1 where slot j of agent i's message was filled.
+    used_cache:       (n, n) bool   slot j of agent i came from j's cache.
+    dropped:          (n, n) bool   the link j → i was dropped at execution (predecessors).
+    """
+
+    broadcast_latent: jax.Array
+    broadcast_action: jax.Array
+    iterations: jax.Array
+    kl: jax.Array
+    elite_value_mean: jax.Array
+    elite_value_max: jax.Array
+    std: jax.Array
+    received: jax.Array
+    used_cache: jax.Array
+    dropped: jax.Array
+
+
+def init_planner_state(world_model: Any, cfg: PlannerConfig,
+                       batch_shape: tuple[int, ...] = ()) -> PlannerState:
+    """A fresh state (zero warm start, empty caches); ``batch_shape`` prepends team axes."""
+    n, a_dim = world_model.spec.num_agents, world_model.spec.action_size
+    d_z, h = world_model.cfg.latent_dim, cfg.horizon
+    b = tuple(batch_shape)
+    return PlannerState(
+        mean=jnp.zeros((*b, n, h, a_dim)),
+        cache_latent=jnp.zeros((*b, n, h + 1, d_z)),
+        cache_action=jnp.zeros((*b, n, h + 1, a_dim)),
+        cache_valid=jnp.zeros((*b, n)),
+    )
+
+
+def reset_planner_state(state: PlannerState, done: jax.Array) -> PlannerState:
+    """Resets the teams where ``done`` (shape = the state's batch shape, e.g. ``(B,)``) is true:
+    a new episode starts with no warm start and empty caches."""
+    done = jnp.asarray(done, bool)
+
+    def reset(x: jax.Array) -> jax.Array:
+        d = done.reshape(done.shape + (1,) * (x.ndim - done.ndim))
+        return jnp.where(d, jnp.zeros_like(x), x)
+
+    return jax.tree.map(reset, state)
+
+
+# --------------------------------------------------------------------------- small pieces
+def _shift(x: jax.Array, axis: int = 0) -> jax.Array:
+    """Shifts a trajectory one step earlier along ``axis``, repeating its last step (warm start
+    of μ; a cached message read one control step later)."""
+    x = jnp.moveaxis(x, axis, 0)
+    return jnp.moveaxis(jnp.concatenate([x[1:], x[-1:]], axis=0), 0, axis)
+
+
+@functools.cache
+def _lowpass_matrix(length: int, cutoff_ratio: float) -> np.ndarray:
+    """The first-order Butterworth low-pass (App. A.2) on ``length`` samples as a matrix ``F``,
+    ``y = F @ x``, built in float64 from the difference equation
+
+        y[h] = (1 - β)/2 (x[h] + x[h-1]) + β y[h-1],   β = (1 - tan(π f_c/f_s)) / (1 + tan(·)),
+
+    started at rest on the first sample (``x[-1] = y[-1] = x[0]``, as ``math.lowpass_filter``).
+    This is the bilinear transform of the paper's H(s) = 2πf_c / (s + 2πf_c): DC gain 1 and
+    -3 dB at f_c. The printed Eq. 10 (and SPEC §2.3) has ``- β y[h-1]``, which with that β
+    gives a DC gain of (1-β)/(1+β) (0.73 at f_c/f_s = 0.2), not a Butterworth response; see
+    docs/DECISIONS.md. The filter is linear (its initial state too), so the matrix is exact;
+    one tiny matmul then replaces a sequential scan over the horizon in every iteration.
+    """
+    beta = sm.butterworth_beta(cutoff_ratio)
+    c = 0.5 * (1.0 - beta)
+    x = np.eye(length)  # column k: an impulse at step k
+    y = np.zeros_like(x)
+    x_prev, y_prev = x[0], x[0]
+    for h in range(length):  # numpy, once per (length, cutoff), never inside a trace
+        y[h] = c * (x[h] + x_prev) + beta * y_prev
+        x_prev, y_prev = x[h], y[h]
+    return y.astype(np.float32)
+
+
+def filter_noise(noise: jax.Array, cutoff_ratio: float | None, axis: int = -2) -> jax.Array:
+    """Low-pass filters sampling noise along its time ``axis`` (App. A.2, see
+    :func:`_lowpass_matrix`); ``cutoff_ratio=None`` returns it unchanged."""
+    if cutoff_ratio is None:
+        return noise
+    f = jnp.asarray(_lowpass_matrix(noise.shape[axis], float(cutoff_ratio)))
+    x = jnp.moveaxis(noise, axis, -1)
+    return jnp.moveaxis(jnp.einsum("...k,hk->...h", x, f), -1, axis)
+
+
+def gaussian_kl(mean_new: jax.Array, std_new: jax.Array, mean_old: jax.Array,
+                std_old: jax.Array) -> jax.Array:
+    """KL(N(μ₁, σ₁²) ‖ N(μ₀, σ₀²)) of diagonal Gaussians, summed over all of ``(H, A)``."""
+    var_ratio = jnp.square(std_new / std_old)
+    return 0.5 * jnp.sum(var_ratio + jnp.square((mean_new - mean_old) / std_old) - 1.0
+                         - jnp.log(var_ratio))
+
+
+# --------------------------------------------------------------------------- agent models
+class _AgentModel(NamedTuple):
+    """One agent's model with its message trajectory bound (what MPPI needs).
+
+    z0:         (d_z,)  E^i(o^i).
+    ctx:        pytree with leading axis H+1: whatever encodes e^i_h for step h.
+    first_step: a (N, A) -> (ẑ_1 (N, d_z), r̂_0 (N,)) from z0 at h = 0.
+    step:       (ctx_h, z (N, d_z), a (N, A)) -> (ẑ' (N, d_z), r̂ (N,)).
+    pi:         (ctx_h, z (N, d_z), key) -> (sampled action (N, A), mean action (N, A)).
+    q:          (z (N, d_z), a (N, A)) -> Q̂ (N,) at h = H, the average of two heads chosen
+                once per agent and control step.
+    """
+
+    z0: jax.Array
+    ctx: Any
+    first_step: Any
+    step: Any
+    pi: Any
+    q: Any
+
+
+def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
+                   key: jax.Array) -> _AgentModel:
+    """Through the public WorldModel methods with the full message input (any compatible
+    object; also the reference the folded model is tested against). ``e``: (H+1, msg)."""
+    z0 = wm.encode(p, obs)
+
+    def step(e_h, z, a):
+        return wm.next(p, z, a, e_h), wm.to_scalar(wm.reward(p, z, a, e_h))
+
+    def pi(e_h, z, k):
+        a, info = wm.pi(p, z, e_h, k)
+        return a, info["mean"]
+
+    def q(z, a):
+        return wm.q_value(p["critic"], z, a, e[-1], key, reduce="avg")
+
+    return _AgentModel(z0, e, lambda a: step(e[0], z0, a), step, pi, q)
+
+
+def _first_dense(tree: Params) -> tuple[tuple[str, ...], dict]:
+    """Path and leaves of the first Dense layer of a networks.MLP (or Ensemble) param tree."""
+    path = ("VmapMLP_0",) if "VmapMLP_0" in tree else ()
+    path = (*path, "NormedLinear_0", "Dense_0")
+    node = tree
+    for k in path:
+        node = node[k]
+    return path, node
+
+
+def _replace_first_dense(tree: Params, path: tuple[str, ...], kernel: jax.Array,
+                         bias: jax.Array) -> Params:
+    if not path:
+        return {"kernel": kernel, "bias": bias}
+    return {**tree, path[0]: _replace_first_dense(tree[path[0]], path[1:], kernel, bias)}
+
+
+def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
+                  key: jax.Array) -> _AgentModel:
+    """WorldModel with the sample-independent inputs folded into first-layer biases.
+
+    Every module's first layer is ``x W + b`` with ``x = [z, a, e]`` (actor: ``[z, e]``), so
+    ``[z, a] W_za + (e W_e + b)``: ``e_h W_e`` is computed once per horizon step instead of
+    once per sample and iteration (the message is ``n (d_z + A + 1)`` wide, the largest part of
+    the input). At ``h = 0`` ``z_0`` is shared too and folds likewise. Exactly the same
+    function as :func:`_generic_model`, up to float rounding (tested).
+    """
+    d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
+    z0 = wm.encode(p, obs)
+
+    def split(name):
+        path, d = _first_dense(p[name])
+        return path, d["kernel"], d["bias"]
+
+    # dynamics / reward: rows [z | a | e]; ctx holds e_h W_e + b for h = 0..H.
+    dyn_path, dyn_k, dyn_b = split("dynamics")
+    rew_path, rew_k, rew_b = split("reward")
+    act_path, act_k, act_b = split("actor")
+    ctx = {
+        "dynamics": e @ dyn_k[d_z + a_dim:] + dyn_b,   # (H+1, mlp)
+        "reward": e @ rew_k[d_z + a_dim:] + rew_b,     # (H+1, mlp)
+        "actor": e @ act_k[d_z:] + act_b,              # (H+1, mlp)
+    }
+
+    def dyn_params(bias, kernel):
+        return {**p, "dynamics": _replace_first_dense(p["dynamics"], dyn_path, kernel, bias)}
+
+    def rew_params(bias, kernel):
+        return {**p, "reward": _replace_first_dense(p["reward"], rew_path, kernel, bias)}
+
+    def step(c, z, a):
+        pd = dyn_params(c["dynamics"], dyn_k[: d_z + a_dim])
+        pr = rew_params(c["reward"], rew_k[: d_z + a_dim])
+        return wm.next(pd, z, a, _EMPTY), wm.to_scalar(wm.reward(pr, z, a, _EMPTY))
+
+    # h = 0: z_0 is the same for every sample, so only a (N, A) meets a per-sample matmul.
+    dyn_b0 = ctx["dynamics"][0] + z0 @ dyn_k[:d_z]
+    rew_b0 = ctx["reward"][0] + z0 @ rew_k[:d_z]
+
+    def first_step(a):
+        pd = dyn_params(dyn_b0, dyn_k[d_z: d_z + a_dim])
+        pr = rew_params(rew_b0, rew_k[d_z: d_z + a_dim])
+        return (wm.next(pd, _EMPTY, a, _EMPTY),
+                wm.to_scalar(wm.reward(pr, _EMPTY, a, _EMPTY)))
+
+    def pi(c, z, k):
+        pa = {**p, "actor": _replace_first_dense(p["actor"], act_path, act_k[:d_z], c["actor"])}
+        a, info = wm.pi(pa, z, _EMPTY, k)
+        return a, info["mean"]
+
+    # Terminal Q: the same two random heads as WorldModel.q_value(key), and only those two.
+    heads = jax.random.choice(key, wm.cfg.num_q, (2,), replace=False)
+    critic = jax.tree.map(lambda x: x[heads], p["critic"])
+    crit_path, crit = _first_dense(critic)
+    crit_k = crit["kernel"]                                         # (2, in, mlp)
+    crit_b = jnp.einsum("m,qmo->qo", e[-1], crit_k[:, d_z + a_dim:]) + crit["bias"]
+    critic = _replace_first_dense(critic, crit_path, crit_k[:, : d_z + a_dim], crit_b)
+    two_heads = wm._critic.clone(num=2)  # noqa: SLF001 - the Ensemble definition, 2 members
+
+    def q(z, a):
+        return jnp.mean(wm.to_scalar(two_heads.apply({"params": critic}, concat(z, a))), axis=0)
+
+    return _AgentModel(z0, ctx, first_step, step, pi, q)
+
+
+def _agent_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
+                 key: jax.Array) -> _AgentModel:
+    if isinstance(wm, WorldModel):
+        return _folded_model(wm, p, obs, e, key)
+    return _generic_model(wm, p, obs, e, key)
+
+
+# --------------------------------------------------------------------------- one agent
+def _tree_at(tree: Any, h: int) -> Any:
+    return jax.tree.map(lambda x: x[h], tree)
+
+
+def _tree_slice(tree: Any, lo: int, hi: int) -> Any:
+    return jax.tree.map(lambda x: x[lo:hi], tree)
+
+
+def _sequence_values(model: _AgentModel, actions: jax.Array, discount: jax.Array,
+                     key: jax.Array) -> jax.Array:
+    """Eq. 6 for ``actions (N, H, A)``: ``Σ_h γ^h R̂(ẑ_h, a_h, e_h) + γ^H Q̂(ẑ_H, π(ẑ_H), e_H)``.
+
+    All N samples go through each layer as one matmul; the horizon is a ``lax.scan``.
+    """
+    horizon = actions.shape[1]
+    z, r0 = model.first_step(actions[:, 0])
+
+    def body(carry, xs):
+        z, ret, disc = carry
+        c, a = xs
+        z, r = model.step(c, z, a)
+        return (z, ret + disc * r, disc * discount), None
+
+    xs = (_tree_slice(model.ctx, 1, horizon), jnp.swapaxes(actions[:, 1:], 0, 1))
+    (z, ret, disc), _ = jax.lax.scan(body, (z, r0, discount), xs)
+    a_term, _ = model.pi(_tree_at(model.ctx, horizon), z, key)
+    return ret + disc * model.q(z, a_term)
+
+
+def _actor_rollouts(model: _AgentModel, num: int, horizon: int, discount: jax.Array,
+                    key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``num`` sequences from π^i rolled through the model, and their Eq. 6 values.
+
+    Computed once per agent and control step (TD-MPC2): they join every iteration's
+    candidates with fixed values. Returns actions ``(num, H, A)`` and values ``(num,)``.
+    """
+    keys = jax.random.split(key, horizon + 1)
+    z0 = jnp.broadcast_to(model.z0, (num, model.z0.shape[-1]))
+
+    def body(carry, xs):
+        z, ret, disc = carry
+        c, k = xs
+        a, _ = model.pi(c, z, k)
+        z, r = model.step(c, z, a)
+        return (z, ret + disc * r, disc * discount), a
+
+    xs = (_tree_slice(model.ctx, 0, horizon), keys[:horizon])
+    (z, ret, disc), actions = jax.lax.scan(body, (z0, jnp.zeros((num,)), jnp.ones(())), xs)
+    a_term, _ = model.pi(_tree_at(model.ctx, horizon), z, keys[horizon])
+    return jnp.swapaxes(actions, 0, 1), ret + disc * model.q(z, a_term)
+
+
+def _broadcast(model: _AgentModel, mean: jax.Array, key: jax.Array
+               ) -> tuple[jax.Array, jax.Array]:
+    """The message an agent sends (§4.2): its final mean rolled through its own model.
+
+    Returns latents ``(H+1, d_z)`` = ẑ_{h+1} and actions ``(H+1, A)`` = μ_h for h < H; step H
+    uses the actor's mean action at ẑ_H, so successors also have e_H for their terminal value.
+    """
+    horizon = mean.shape[0]
+
+    def body(z, xs):
+        c, a = xs
+        z, _ = model.step(c, z, a[None])
+        return z, z[0]
+
+    xs = (_tree_slice(model.ctx, 0, horizon), mean)
+    z, latents = jax.lax.scan(body, model.z0[None], xs)
+    c_term = _tree_at(model.ctx, horizon)
+    _, a_term = model.pi(c_term, z, key)
+    z_last, _ = model.step(c_term, z, a_term)
+    return (jnp.concatenate([latents, z_last], axis=0),
+            jnp.concatenate([mean, a_term], axis=0))
+
+
+class _AgentPlan(NamedTuple):
+    action: jax.Array            # (A,) executed
+    mean: jax.Array              # (H, A)
+    std: jax.Array               # (H, A)
+    iterations: jax.Array        # () int32
+    kl: jax.Array                # ()
+    elite_value_mean: jax.Array  # ()
+    elite_value_max: jax.Array   # ()
+    latent: jax.Array            # (H+1, d_z) broadcast
+    bcast_action: jax.Array      # (H+1, A) broadcast
+
+
+def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Message,
+                prev_mean: jax.Array, key: jax.Array, discount: jax.Array,
+                train: bool) -> _AgentPlan:
+    """MPPI for one agent given its message trajectory (App. A.1 S2-S5).
+
+    p: one agent's params; obs (O,); msg: latent (H+1, n, d_z), action (H+1, n, A),
+    mask (H+1, n); prev_mean (H, A) from the last control step (shifted here).
+    """
+    horizon, a_dim = prev_mean.shape
+    k_model, k_actor, k_iter, k_exec, k_bcast = jax.random.split(key, 5)
+    model = _agent_model(wm, p, obs, as_input(msg), k_model)
+
+    if cfg.num_pi_trajs > 0:
+        pi_actions, pi_values = _actor_rollouts(model, cfg.num_pi_trajs, horizon, discount,
+                                                k_actor)
+
+    def iterate(mean, std, k):
+        """One MPPI iteration: sample, evaluate, refit to the weighted elites (Eq. 8)."""
+        k_noise, k_value = jax.random.split(jax.random.fold_in(k_iter, k))
+        eps = jax.random.normal(k_noise, (cfg.num_samples, horizon, a_dim))
+        eps = filter_noise(eps, cfg.cutoff_ratio, axis=1)  # App. A.2: smooth in time
+        actions = jnp.clip(mean + std * eps, -1.0, 1.0)
+        values = _sequence_values(model, actions, discount, k_value)
+        if cfg.num_pi_trajs > 0:
+            actions = jnp.concatenate([actions, pi_actions], axis=0)
+            values = jnp.concatenate([values, pi_values], axis=0)
+        values = jnp.nan_to_num(values, nan=-jnp.inf)  # a NaN sample never becomes an elite
+        elite_values, idx = jax.lax.top_k(values, cfg.num_elites)
+        elites = actions[idx]                                          # (M, H, A)
+        w = jnp.exp(cfg.temperature * (elite_values - elite_values[0]))  # [0] is the max
+        w = w / jnp.sum(w)
+        new_mean = jnp.einsum("m,mha->ha", w, elites)
+        new_std = jnp.sqrt(jnp.einsum("m,mha->ha", w, jnp.square(elites - new_mean)))
+        new_std = jnp.clip(new_std, cfg.min_std, cfg.max_std)
+        return new_mean, new_std, elite_values
+
+    class Carry(NamedTuple):
+        k: jax.Array
+        converged: jax.Array
+        mean: jax.Array
+        std: jax.Array
+        kl: jax.Array
+        elite_mean: jax.Array
+        elite_max: jax.Array
+
+    def cond(c: Carry) -> jax.Array:
+        return (c.k < cfg.iterations) & ~c.converged
+
+    def body(c: Carry) -> Carry:
+        new_mean, new_std, elite_values = iterate(c.mean, c.std, c.k)
+        kl = gaussian_kl(new_mean, new_std, c.mean, c.std)
+        # Explicit freeze: a converged plan keeps its μ, σ while a batch (vmap over teams or
+        # agents) runs on, so batched and single calls give identical results.
+        live = ~c.converged
+        keep = lambda new, old: jnp.where(live, new, old)  # noqa: E731
+        done = (kl < cfg.kl_threshold) if cfg.kl_threshold is not None else jnp.zeros((), bool)
+        return Carry(
+            k=c.k + live.astype(jnp.int32),
+            converged=c.converged | (live & done),
+            mean=keep(new_mean, c.mean), std=keep(new_std, c.std), kl=keep(kl, c.kl),
+            elite_mean=keep(jnp.mean(elite_values), c.elite_mean),
+            elite_max=keep(elite_values[0], c.elite_max),
+        )
+
+    init = Carry(
+        k=jnp.zeros((), jnp.int32), converged=jnp.zeros((), bool),
+        mean=_shift(prev_mean),  # warm start: last plan one step on, last step repeated
+        std=jnp.full((horizon, a_dim), cfg.max_std),
+        kl=jnp.full((), jnp.inf), elite_mean=jnp.zeros(()), elite_max=jnp.zeros(()),
+    )
+    out = jax.lax.while_loop(cond, body, init)
+
+    action = out.mean[0]
+    if train:  # explore around the plan: the first step's N(μ_0, σ_0²)
+        action = action + out.std[0] * jax.random.normal(k_exec, (a_dim,))
+    action = jnp.clip(action, -1.0, 1.0)
+    latent, bcast_action = _broadcast(model, out.mean, k_bcast)
+    return _AgentPlan(action, out.mean, out.std, out.k, out.kl, out.elite_mean, out.elite_max,
+                      latent, bcast_action)
+
+
+# --------------------------------------------------------------------------- checks
+def _check(wm: Any, cfg: PlannerConfig, params: Params, state: PlannerState, obs: jax.Array,
+           key: jax.Array, discount: Any, order: jax.Array | None) -> None:
+    """Trace-time validation with messages that name the offending input and its shapes."""
+    if not isinstance(cfg, PlannerConfig):
+        raise ValueError(f"plan: cfg must be a PlannerConfig, got {type(cfg).__name__}")
+    try:
+        n, o_dim, a_dim = wm.spec.num_agents, wm.spec.obs_size, wm.spec.action_size
+        d_z, mode = wm.cfg.latent_dim, getattr(wm.cfg, "message_mode", "seq")
+    except AttributeError as err:
+        raise ValueError("plan: world_model must expose spec.(num_agents, obs_size, "
+                         "action_size) and cfg.latent_dim like seqwm_jax.WorldModel") from err
+    if mode not in ("seq", "dec"):
+        raise ValueError(f"plan: message_mode {mode!r} is not supported by the planner "
+                         "(supported: 'seq', 'dec')")
+    obs_shape = tuple(np.shape(obs))
+    if obs_shape != (n, o_dim):
+        raise ValueError(
+            f"plan: obs must be one team's observations of shape (num_agents, obs_size) = "
+            f"({n}, {o_dim}), got {obs_shape}; vmap plan over teams for a batch")
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        shape = tuple(np.shape(leaf))
+        if not shape or shape[0] != n:
+            raise ValueError(
+                f"plan: params{jax.tree_util.keystr(path)} has shape {shape}: team params "
+                f"need a leading agent axis of size num_agents={n} (WorldModel.init_team)")
+    if isinstance(wm, WorldModel):
+        want = jax.eval_shape(wm.init_team, jax.random.key(0))
+        if jax.tree.structure(want) != jax.tree.structure(params):
+            raise ValueError("plan: params do not have the structure of "
+                             "world_model.init_team(key)")
+        for (path, w), g in zip(jax.tree_util.tree_leaves_with_path(want),
+                                jax.tree.leaves(params), strict=True):
+            if tuple(w.shape) != tuple(np.shape(g)):
+                raise ValueError(
+                    f"plan: params{jax.tree_util.keystr(path)} has shape {tuple(np.shape(g))}, "
+                    f"but this world model expects {tuple(w.shape)}")
+    h = cfg.horizon
+    expect = {"mean": (n, h, a_dim), "cache_latent": (n, h + 1, d_z),
+              "cache_action": (n, h + 1, a_dim), "cache_valid": (n,)}
+    if not isinstance(state, PlannerState):
+        raise ValueError(f"plan: state must be a PlannerState, got {type(state).__name__}")
+    for name, shape in expect.items():
+        got = tuple(np.shape(getattr(state, name)))
+        if got != shape:
+            raise ValueError(
+                f"plan: state.{name} has shape {got}, expected {shape} for n={n}, H={h}, "
+                f"A={a_dim}, d_z={d_z}; make it with init_planner_state(world_model, cfg)")
+    key_shape = tuple(np.shape(key))
+    typed = jnp.issubdtype(getattr(key, "dtype", np.float32), jax.dtypes.prng_key)
+    if (typed and key_shape != ()) or (not typed and key_shape != (2,)):
+        raise ValueError(f"plan: key must be a single PRNG key (jax.random.key or PRNGKey), "
+                         f"got shape {key_shape}; vmap plan over teams for a batch of keys")
+    if np.shape(discount) != ():
+        raise ValueError(f"plan: discount must be a scalar, got shape {np.shape(discount)}")
+    if order is not None:
+        if tuple(np.shape(order)) != (n,) or not jnp.issubdtype(order.dtype, jnp.integer):
+            raise ValueError(f"plan: order must be an integer permutation of shape ({n},), got "
+                             f"{getattr(order, 'dtype', type(order))}{tuple(np.shape(order))}")
+
+
+# --------------------------------------------------------------------------- the team
+def _message(latent: jax.Array, action: jax.Array, mask: jax.Array) -> Message:
+    """Slots ``(n, H+1, ·)`` (by sender) with a slot mask ``(n,)`` -> a per-step Message."""
+    h1 = latent.shape[1]
+    return Message(latent=jnp.swapaxes(latent, 0, 1), action=jnp.swapaxes(action, 0, 1),
+                   mask=jnp.broadcast_to(mask, (h1, mask.shape[0])))
+
+
+def _sequential(wm, cfg, params, state, obs, keys, drop, discount, train, order):
+    """Agents plan in ``order`` (a ``lax.scan``); the carry is the team's fresh broadcasts."""
+    n = obs.shape[0]
+    cached_z, cached_a = _shift(state.cache_latent, 1), _shift(state.cache_action, 1)
+    dec = getattr(wm.cfg, "message_mode", "seq") == "dec"
+
+    def body(carry, xs):
+        fresh_z, fresh_a, filled = carry
+        agent, p, o, prev_mean, k, drop_row = xs
+        # Link j -> agent: fresh if j has planned and the link holds; j's cache shifted by a
+        # step if the link dropped (communication cache, §4.2); else empty.
+        fresh = filled * (1.0 - drop_row)
+        cached = filled * drop_row * state.cache_valid * float(cfg.use_cache)
+        if dec:
+            fresh, cached = jnp.zeros_like(fresh), jnp.zeros_like(cached)
+        mask = fresh + cached
+        lat = fresh[:, None, None] * fresh_z + cached[:, None, None] * cached_z
+        act = fresh[:, None, None] * fresh_a + cached[:, None, None] * cached_a
+        res = _plan_agent(wm, cfg, p, o, _message(lat, act, mask), prev_mean, k, discount,
+                          train)
+        carry = (fresh_z.at[agent].set(res.latent), fresh_a.at[agent].set(res.bcast_action),
+                 filled.at[agent].set(1.0))
+        return carry, (res, mask, cached > 0)
+
+    if order is None:
+        agents = jnp.arange(n)
+        xs = (agents, params, obs, state.mean, keys, drop)
+    else:
+        agents = order
+        take = lambda x: x[order]  # noqa: E731 - one gather; scan then slices in order
+        xs = (agents, jax.tree.map(take, params), obs[order], state.mean[order], keys[order],
+              drop[order])
+    init = (jnp.zeros_like(state.cache_latent), jnp.zeros_like(state.cache_action),
+            jnp.zeros((n,)))
+    _, (res, mask, used) = jax.lax.scan(body, init, xs)
+    if order is not None:  # scan outputs are by position; return them by agent id
+        inv = jnp.argsort(order)
+        res, mask, used = jax.tree.map(lambda y: y[inv], (res, mask, used))
+    return res, mask, used
+
+
+def _blocking_free(wm, cfg, params, state, obs, keys, drop, discount, train, order):
+    """All agents plan at once from their predecessors' shifted caches (App. A.3)."""
+    n = obs.shape[0]
+    pos = jnp.arange(n) if order is None else jnp.argsort(order)  # position of each agent
+    pred = (pos[None, :] < pos[:, None]).astype(jnp.float32)       # [i, j]: j precedes i
+    mask = pred * state.cache_valid[None, :] * (1.0 - drop)
+    if getattr(wm.cfg, "message_mode", "seq") == "dec":
+        mask = jnp.zeros_like(mask)
+    cached_z, cached_a = _shift(state.cache_latent, 1), _shift(state.cache_action, 1)
+
+    def one(p, o, prev_mean, k, m):
+        msg = _message(m[:, None, None] * cached_z, m[:, None, None] * cached_a, m)
+        return _plan_agent(wm, cfg, p, o, msg, prev_mean, k, discount, train)
+
+    res = jax.vmap(one)(params, obs, state.mean, keys, mask)
+    return res, mask, mask > 0
+
+
+@functools.partial(jax.jit, static_argnames=("world_model", "cfg", "train"))
+def plan(world_model: WorldModel, cfg: PlannerConfig, params: Params, state: PlannerState,
+         obs: jax.Array, key: jax.Array, discount: float | jax.Array, train: bool = False,
+         order: jax.Array | None = None) -> tuple[jax.Array, PlannerState, PlanInfo]:
+    """One control step of the sequential MPPI planner for one team (paper §4.2, App. A).
+
+    Args:
+      world_model: static; a :class:`~seqwm_jax.world_model.WorldModel` (or an object with its
+        public methods), ``n = spec.num_agents``, ``O = spec.obs_size``,
+        ``A = spec.action_size``, ``d_z = cfg.latent_dim``.
+      cfg: static :class:`~seqwm_jax.config.PlannerConfig` (``H = cfg.horizon``).
+      params: team parameters, every leaf with a leading agent axis ``(n, ...)``
+        (``world_model.init_team``).
+      state: :class:`PlannerState` of this team (:func:`init_planner_state` at an episode
+        start, or :func:`reset_planner_state`).
+      obs: ``(n, O)`` this team's observations, row i = agent i.
+      key: one PRNG key (``jax.random.key`` or ``PRNGKey``).
+      discount: scalar γ (traced: changing it does not recompile).
+      train: static; sample the executed action around the plan mean (else the mean).
+      order: optional ``(n,)`` int permutation, ``order[k]`` = the agent planning k-th
+        (default ``arange(n)``). Pass it unbatched (``in_axes=None``) under ``vmap`` over
+        teams: a per-team order makes every team gather its own copy of the parameters.
+
+    Returns:
+      actions ``(n, A)`` in [-1, 1] (row i = agent i), the new :class:`PlannerState`
+      (final means; caches = this step's broadcasts) and a :class:`PlanInfo`.
+
+    Batched use: ``jax.vmap(plan, in_axes=(None, None, None, 0, 0, 0, None))`` over teams
+    (with static args bound via ``functools.partial`` first, e.g.
+    ``jax.vmap(partial(plan, wm, cfg, train=True), in_axes=(None, 0, 0, 0, None))``).
+    """
+    _check(world_model, cfg, params, state, obs, key, discount, order)
+    n = obs.shape[0]
+    discount = jnp.asarray(discount, jnp.float32)
+    k_drop, k_agents = jax.random.split(key)
+    keys = jax.random.split(k_agents, n)  # by agent id: both modes give agent i the same key
+    if cfg.exec_drop_prob > 0.0:
+        drop = jax.random.bernoulli(k_drop, cfg.exec_drop_prob, (n, n)).astype(jnp.float32)
+    else:
+        drop = jnp.zeros((n, n))
+    run = _sequential if cfg.mode == "sequential" else _blocking_free
+    res, received, used = run(world_model, cfg, params, state, obs, keys, drop, discount,
+                              train, order)
+
+    pos = jnp.arange(n) if order is None else jnp.argsort(order)
+    pred = pos[None, :] < pos[:, None]
+    new_state = PlannerState(mean=res.mean, cache_latent=res.latent,
+                             cache_action=res.bcast_action, cache_valid=jnp.ones((n,)))
+    info = PlanInfo(
+        broadcast_latent=res.latent, broadcast_action=res.bcast_action,
+        iterations=res.iterations, kl=res.kl, elite_value_mean=res.elite_value_mean,
+        elite_value_max=res.elite_value_max, std=res.std, received=received,
+        used_cache=used, dropped=(drop > 0) & pred,
+    )
+    return res.action, new_state, info
