@@ -69,9 +69,10 @@ class EnvConfig:
     """Robot model (``envs_mjx.robots.ROBOTS``)."""
     solver: str = "newton"
     """MuJoCo constraint solver: ``newton`` or ``cg``."""
-    solver_iterations: int = 2
-    """Solver iterations per substep (Newton converges in 1-2 on these small scenes)."""
-    ls_iterations: int = 4
+    solver_iterations: int = 4
+    """Newton iterations per substep (upper bound; it stops at convergence). With 1-2 the
+    robots pushing the PushBox box felt ~3x too much friction (unconverged solution)."""
+    ls_iterations: int = 8
     """Line-search iterations per solver iteration."""
     ego_centric: bool = True
     """Express observations in each agent's own frame (paper App. C: sim-to-real)."""
@@ -90,7 +91,9 @@ class EnvConfig:
         if self.episode_length is not None:
             _check(self.episode_length >= 1, self, "episode_length", ">= 1 or None")
         _check(self.ctrl_dt > 0, self, "ctrl_dt", "> 0")
-        _check(0 < self.sim_dt <= self.ctrl_dt, self, "sim_dt", "in (0, ctrl_dt]")
+        # The servos run at kv * dt / m = 0.5 for 25 ms; above 50 ms Euler would oscillate.
+        _check(0 < self.sim_dt <= min(self.ctrl_dt, 0.05), self, "sim_dt",
+               "in (0, min(ctrl_dt, 0.05)]")
         ratio = self.ctrl_dt / self.sim_dt
         _check(abs(ratio - round(ratio)) < 1e-6, self, "sim_dt", "a divisor of ctrl_dt")
         _check(self.robot in ROBOTS, self, "robot", f"one of {sorted(ROBOTS)}")
@@ -169,7 +172,8 @@ class MultiAgentEnv:
                 raise ValueError(f"{self.config_cls.__name__} lacks the scale reward_{term}")
         cfg = self.config
         self.num_agents = self._num_agents()
-        self.robots: RobotModel = make_robot(cfg.robot, [f"robot{i}" for i in range(self.num_agents)])
+        names = [f"robot{i}" for i in range(self.num_agents)]
+        self.robots: RobotModel = make_robot(cfg.robot, names)
         self.action_size = self.robots.command_size
         self.dt = cfg.ctrl_dt
         self.n_substeps = cfg.n_substeps
@@ -240,9 +244,10 @@ class MultiAgentEnv:
         cfg = self.config
         opt = spec.option
         opt.timestep = cfg.sim_dt
-        # implicitfast treats the velocity servos' damping implicitly: stable at 25 ms substeps
-        # with stiff gains, where Euler would need ~4x smaller steps.
-        opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        # Semi-implicit Euler: the servo gains keep kv * dt / m at ~0.5 (stable, no overshoot)
+        # at 25 ms. implicitfast was tried first and blew up (box speeds > 100 m/s) as soon as
+        # a robot pushed the free box with pyramidal box-floor friction, on MuJoCo C and MJX.
+        opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
         opt.solver = _SOLVERS[cfg.solver]
         opt.iterations = cfg.solver_iterations
         opt.ls_iterations = cfg.ls_iterations

@@ -147,3 +147,18 @@ def pair_distances(xy: jax.Array) -> jax.Array:
     """Distances of the unordered agent pairs ``(N*(N-1)/2,)`` from positions ``(N, 2)``."""
     i, j = np.triu_indices(xy.shape[0], k=1)
     return jnp.linalg.norm(xy[i] - xy[j], axis=-1)
+
+
+def vector_features(vec: jax.Array, yaw: jax.Array, ego: bool) -> jax.Array:
+    """Per agent, (x, y, norm) of world vectors ``(K, 2)`` (or ``(N, K, 2)``) expressed in each
+    agent's frame (``yaw`` ``(N,)``) when ``ego``: ``(N, K * 3)``."""
+    n = yaw.shape[0]
+    vec = to_agent_frame(jnp.broadcast_to(vec, (n, *vec.shape[-2:])), yaw, ego)
+    norm = jnp.linalg.norm(vec, axis=-1, keepdims=True)
+    return jnp.concatenate([vec, norm], -1).reshape(n, -1)
+
+
+def rotate(vec: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Rotates ``(..., 2)`` vectors by ``yaw`` (broadcast)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]], -1)

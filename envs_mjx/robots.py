@@ -29,12 +29,14 @@ TRUNK_HEIGHT = 0.30
 # Command scale: the paper's robots take [vx, vy, yaw_rate] up to 1.0 m/s, 0.5 m/s, 0.5 rad/s.
 MAX_VEL = (1.0, 0.5, 0.5)
 # Velocity-servo gains and force limits. kv / m = 20 1/s gives a ~50 ms velocity time constant
-# (close to a Go2's locomotion controller); implicitfast integration keeps these stiff dampers
-# stable at 25 ms substeps. 100 N / 15 Nm roughly match what a Go2 can push; they are well above
-# the ~35 N needed to slide the PushBox box, so one robot can move it but not steer it.
+# (close to a Go2's locomotion controller); kv * dt / m = 0.5 keeps these dampers stable and
+# non-oscillating under semi-implicit Euler at 25 ms substeps (yaw: 4 * 0.025 / 0.19 = 0.53).
+# 70 N / 15 Nm: roughly what a Go2 can push, above the 30-44 N needed to slide the PushBox box
+# (one robot can move it but not steer it) and below the ~98 N that tips a 1 m cube pushed at
+# trunk height.
 KV_LIN = 300.0
 KV_YAW = 4.0
-FORCE_LIN = 100.0
+FORCE_LIN = 70.0
 TORQUE_YAW = 15.0
 
 
@@ -81,7 +83,7 @@ class BaseRobot(RobotModel):
     """Rigid trunk on planar joints with force-limited velocity servos (SPEC 3.2 "base")."""
 
     def add_to_spec(self, spec: mujoco.MjSpec, rgba: Sequence[Sequence[float]]) -> None:
-        for name, color in zip(self.names, rgba):  # rgba: at least n colours
+        for name, color in zip(self.names, rgba, strict=False):  # rgba: >= n colours
             # The body frame sits at the world origin lifted to standing height, so the slide
             # joint values *are* the world x, y and the hinge value is the yaw.
             body = spec.worldbody.add_body(name=name, pos=[0.0, 0.0, TRUNK_HEIGHT])
