@@ -46,11 +46,25 @@ def latest_step(run_dir: str) -> int | None:
     return step
 
 
+def _leaf_name(keys: tuple[Any, ...]) -> str:
+    """A path through a pytree as ``a/b/0``: orbax's metadata and the live tree spell
+    dataclass fields differently (dict keys vs attributes), so compare names only."""
+    parts = []
+    for k in keys:
+        for attr in ("key", "name", "idx"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            parts.append(str(k))
+    return "/".join(parts)
+
+
 def _check_matches(path: str, stored: Any, target: Any) -> None:
     """Raises :class:`CheckpointError` naming the first leaf whose structure/shape/dtype differ."""
     stored_leaves = dict(jax.tree_util.tree_flatten_with_path(stored)[0])
     target_leaves = dict(jax.tree_util.tree_flatten_with_path(target)[0])
-    fmt = jax.tree_util.keystr
+    fmt = _leaf_name
     if not stored_leaves:
         raise CheckpointError(f"checkpoint {path} has no readable state (corrupt metadata?)")
     missing = set(map(fmt, target_leaves)) - set(map(fmt, stored_leaves))

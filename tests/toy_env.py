@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs_mjx.base import EnvState
 
@@ -26,7 +27,7 @@ class Rendezvous:
     def _observe(self, pos: jax.Array, goal: jax.Array) -> jax.Array:
         rel_goal = goal[None] - pos  # (n, 2)
         others = pos[None, :, :] - pos[:, None, :]  # (n, n, 2)
-        mask = ~jnp.eye(self.num_agents, dtype=bool)
+        mask = ~np.eye(self.num_agents, dtype=bool)  # static: boolean indexing needs it
         others = others[mask].reshape(self.num_agents, -1)
         return jnp.concatenate([rel_goal, others], axis=-1)
 
