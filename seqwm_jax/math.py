@@ -91,17 +91,18 @@ def butterworth_beta(cutoff_ratio: float) -> float:
 def lowpass_filter(x: jax.Array, beta: float, axis: int = 0) -> jax.Array:
     """First-order Butterworth low-pass along ``axis`` (App. A.2, Eq. 10).
 
-    ``y[h] = (1 - beta)/2 * (x[h] + x[h-1]) - beta * y[h-1]`` with ``x[-1] = y[-1] = 0``
-    would shrink the first sample; instead the filter starts at rest on the first sample
-    (``x[-1] = x[0]``, ``y[-1] = x[0]``), the steady state of a constant input, so the gain
-    at DC is exactly 1 from the first step on.
+    ``y[h] = (1 - beta)/2 * (x[h] + x[h-1]) + beta * y[h-1]``: the bilinear transform of
+    ``H(s) = 2 pi f_c / (s + 2 pi f_c)``. The paper prints ``- beta y[h-1]``; with its beta that
+    has DC gain (1 - beta)/(1 + beta), not 1, so the sign is a typo (docs/DECISIONS.md).
+    A zero initial state would shrink the first sample; the filter instead starts at rest on
+    the first sample (``x[-1] = y[-1] = x[0]``), so a constant input passes with gain 1.
     """
     x = jnp.moveaxis(x, axis, 0)
     c = 0.5 * (1.0 - beta)
 
     def step(carry, x_h):
         x_prev, y_prev = carry
-        y = c * (x_h + x_prev) - beta * y_prev
+        y = c * (x_h + x_prev) + beta * y_prev
         return (x_h, y), y
 
     _, y = jax.lax.scan(step, (x[0], x[0]), x)
