@@ -21,6 +21,15 @@ _REGISTRY: dict[str, TaskEntry] = {
     "gate5": TaskEntry("envs_mjx.gate", "Gate", {"n_agents": 5}),
     "pushbox": TaskEntry("envs_mjx.pushbox", "PushBox", {}),
     "shepherd": TaskEntry("envs_mjx.shepherd", "Shepherd", {}),
+    # Dual Shadow-hand tasks (envs_mjx/hands, after Bi-DexHands).
+    "hands_over": TaskEntry("envs_mjx.hands.over", "Over", {}),
+    "hands_catch_abreast": TaskEntry("envs_mjx.hands.catch_abreast", "CatchAbreast", {}),
+    "hands_catch_over2underarm": TaskEntry(
+        "envs_mjx.hands.catch_over2underarm", "CatchOver2Underarm", {}
+    ),
+    "hands_bottle_cap": TaskEntry("envs_mjx.hands.bottle_cap", "BottleCap", {}),
+    "hands_pen": TaskEntry("envs_mjx.hands.pen", "Pen", {}),
+    "hands_scissors": TaskEntry("envs_mjx.hands.scissors", "Scissors", {}),
 }
 
 
