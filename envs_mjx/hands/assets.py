@@ -184,10 +184,10 @@ def hand_xml(visual_meshes: bool = False) -> str:
             geom.set("margin", "0")
         joint = cls.find("joint")
         if name == "asset_class" and joint is not None:
-            # Frictionloss 0.001 N m is negligible next to the servos but costs MJX one
-            # constraint row per dof and makes the Newton problem non-smooth; the 0.01 rad
-            # limit margin kept every straight finger's limit active at rest. Both slowed
-            # convergence enough that a 4-iteration cap blew the egg away (see DECISIONS).
+            # Frictionloss 0.001 N m is negligible next to the servos but costs MJX a
+            # constraint row per dof (48 static rows) and makes the Newton problem
+            # non-smooth; the 0.01 rad limit margin kept every straight finger's limit row
+            # active at rest.
             joint.set("frictionloss", "0")
             joint.set("margin", "0")
         if name == "DC_Hand" and geom is not None:
@@ -297,8 +297,8 @@ class PhysicsOptions:
     """MuJoCo options of a hand scene (see docs/DECISIONS.md, "Dual-hand environments")."""
 
     timestep: float = 1.0 / 120.0
-    iterations: int = 6
-    ls_iterations: int = 8
+    iterations: int = 4
+    ls_iterations: int = 6
     # Per-condim-group caps on contacts that reach the solver (deepest kept) and per type-pair
     # caps on candidate pairs that reach the narrow phase (nearest kept).
     max_contact_points: int = 24

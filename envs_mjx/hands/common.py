@@ -64,10 +64,10 @@ class HandsConfig(EnvConfig):
     """Control period, s: 60 Hz, as Bi-DexHands (its episode lengths are in these steps)."""
     sim_dt: float = 1.0 / 120.0
     """Physics timestep, s (2 substeps per control step, as Bi-DexHands' 2 PhysX substeps)."""
-    solver_iterations: int = 6
-    """Newton iterations per substep (upper bound; ~2 are used on average). With a cap of 3-4
-    unconverged steps threw the resting egg off the palm at metres per second."""
-    ls_iterations: int = 8
+    solver_iterations: int = 4
+    """Newton iterations per substep (upper bound; 1.2-2 are used on average, and random-action
+    rollouts with a cap of 4 match fully converged ones)."""
+    ls_iterations: int = 6
     """Line-search iterations per Newton iteration."""
     ego_centric: bool = False
     """Express observations in each agent's spawn frame instead of the world frame."""

@@ -64,6 +64,10 @@ def add_egg(spec: mujoco.MjSpec, pos, name: str = "egg") -> None:
     body.explicitinertial = True
     body.mass = mass
     body.inertia = inertia
+    # Set the inertial frame explicitly: MjSpec's add_body(pos=...) leaves ipos = pos, which
+    # put the centre of mass 0.67 m away from the egg (found by the free-fall test).
+    body.ipos = [0.0, 0.0, 0.0]
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
     body.add_geom(
         name=name,
         type=mujoco.mjtGeom.mjGEOM_CAPSULE,
