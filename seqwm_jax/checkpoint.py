@@ -27,10 +27,17 @@ def _manager(run_dir: str, max_to_keep: int = 2) -> ocp.CheckpointManager:
                                  options=options)
 
 
+def _flat(tree: Any) -> dict[str, Any]:
+    """Non-empty leaves by path name. Orbax cannot store zero-size arrays (``mjx.Data`` has
+    several); they carry no data, so restore takes them from the target's structure."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {_leaf_name(k).replace("/", "__"): v for k, v in leaves if np.size(v) > 0}
+
+
 def save(run_dir: str, step: int, state: Any, meta: dict[str, Any]) -> None:
     """Saves ``state`` (a pytree of arrays) and JSON ``meta`` as checkpoint ``step``; blocks."""
     mgr = _manager(run_dir)
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
                                            meta=ocp.args.JsonSave(meta)), force=True)
     mgr.wait_until_finished()
     mgr.close()
@@ -101,12 +108,17 @@ def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, di
     except Exception as err:  # orbax raises many types for unreadable metadata
         mgr.close()
         raise CheckpointError(f"checkpoint {path} is unreadable: {err}") from err
-    _check_matches(path, stored, target)
+    flat_target = _flat(target)
+    _check_matches(path, stored, flat_target)
     try:
-        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
-                                                        meta=ocp.args.JsonRestore()))
+        out = mgr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(flat_target), meta=ocp.args.JsonRestore()))
     except Exception as err:
         raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {err}") from err
     finally:
         mgr.close()
-    return out.state, dict(out.meta)
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(target)
+    names = [_leaf_name(k).replace("/", "__") for k, _ in leaves]
+    values = [out.state[n] if n in out.state else v for n, (_, v) in zip(names, leaves,
+                                                                          strict=True)]
+    return jax.tree_util.tree_unflatten(treedef, values), dict(out.meta)

@@ -221,6 +221,8 @@ class TrainConfig:
     """Checkpoint every this many env steps (and at the end)."""
     log_dir: str = "runs"
     """Root of runs/<task>/<timestamp>/."""
+    time_limit_s: float | None = None
+    """Stop (after a checkpoint) once the job has run this long; continue with --resume."""
 
     def __post_init__(self) -> None:
         _positive(self, "num_envs", "steps_per_iter", "total_env_steps", "buffer_size",

@@ -87,6 +87,10 @@ class Logger:
             self.evals.write({"env_steps": env_steps, "time_s": row["time_s"], **self.last_eval})
             plot_learning_curve(self.evals.path, os.path.join(self.run_dir, "learning_curve.png"),
                                 title=os.path.basename(os.path.dirname(self.run_dir)))
+            tqdm.write(f"eval @ {env_steps} steps ({row['time_s']:.0f} s): success "
+                       f"{self.last_eval.get('eval/success', float('nan')):.2f}, return "
+                       f"{self.last_eval.get('eval/return', float('nan')):.1f}, "
+                       f"{scalars.get('steps_per_s', 0.0):.0f} steps/s")
         self.bar.update(env_steps - self.bar.n)
         self.bar.set_postfix({
             "success": f"{self.last_eval.get('eval/success', float('nan')):.2f}",
