@@ -1,0 +1,1 @@
+"""SeqWM-JAX experiments: named configs, benchmarks, baselines and result tables."""

@@ -1,0 +1,156 @@
+"""Benchmark of the MJX environments: env steps/s and agent-steps/s per task and batch size.
+
+    python -m experiments.bench.envs                       # defaults: CPU-sized or GPU-sized
+    python -m experiments.bench.envs --tasks gate --sizes 1024,4096 --set solver_iterations=2
+
+Each measurement jits ``lax.scan`` over ``--steps`` control steps of ``vmap(env.step)`` (the
+auto-reset env, random actions drawn inside the scan, so nothing leaves the device), runs it
+once to compile and warm up, then reports the median of ``--repeats`` timed runs (each ended by
+``block_until_ready``). Writes a JSON with the device, versions, date and commit to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import datetime
+import json
+import os
+import statistics
+import subprocess
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+import envs_mjx
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def make_rollout(env, batch: int, steps: int):
+    """A jitted ``(state, key) -> (state, reward_sum)`` running ``steps`` batched steps."""
+    vstep = jax.vmap(env.step)
+    shape = (batch, env.num_agents, env.action_size)
+
+    def body(carry, key):
+        state, total = carry
+        action = jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
+        state = vstep(state, action)
+        return (state, total + state.reward.sum()), None
+
+    @jax.jit
+    def rollout(state, key):
+        (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(key, steps))
+        return state, total
+
+    return rollout
+
+
+def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict) -> dict:
+    env = envs_mjx.make(task, **overrides)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    rollout = make_rollout(env, batch, steps)
+    t0 = time.perf_counter()
+    state, total = jax.block_until_ready(rollout(state, jax.random.PRNGKey(1)))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        state, total = jax.block_until_ready(rollout(state, jax.random.PRNGKey(2 + r)))
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    env_steps = batch * steps / med
+    return {
+        "task": task,
+        "batch": batch,
+        "num_agents": env.num_agents,
+        "steps_per_run": steps,
+        "repeats": repeats,
+        "median_s": med,
+        "min_s": min(times),
+        "env_steps_per_s": env_steps,
+        "agent_steps_per_s": env_steps * env.num_agents,
+        "ms_per_batched_step": 1e3 * med / steps,
+        "first_call_s": compile_s,
+        "substeps": env.n_substeps,
+        "overrides": {k: repr(v) for k, v in overrides.items()},
+    }
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    on_gpu = jax.default_backend() == "gpu"
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--tasks", default="gate,gate5,pushbox,shepherd",
+                   help=f"comma-separated, from {list(envs_mjx.TASKS)}")
+    p.add_argument("--sizes", default="256,1024,4096" if on_gpu else "1,32",
+                   help="comma-separated batch sizes (number of parallel envs)")
+    p.add_argument("--steps", type=int, default=100 if on_gpu else 20,
+                   help="control steps per timed run")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs (median reported)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="config override for every task, e.g. solver_iterations=2")
+    p.add_argument("--out", default="experiments/results/bench_envs.json")
+    args = p.parse_args(argv)
+
+    tasks = [t for t in args.tasks.split(",") if t]
+    for t in tasks:
+        if t not in envs_mjx.TASKS:
+            raise SystemExit(f"unknown task {t!r}; valid: {list(envs_mjx.TASKS)}")
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    overrides = {}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        overrides[name] = _parse_value(value)
+
+    dev = jax.devices()[0]
+    header = f"{'task':10s} {'batch':>6s} {'env steps/s':>12s} {'agent steps/s':>14s} " \
+             f"{'ms/step':>9s} {'compile s':>9s}"
+    print(f"device: {dev.device_kind} ({jax.default_backend()}, {os.cpu_count()} CPUs)")
+    print(header)
+    results = []
+    for task in tasks:
+        for batch in sizes:
+            r = bench_one(task, batch, args.steps, args.repeats, overrides)
+            results.append(r)
+            print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
+                  f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
+                  f"{r['first_call_s']:9.1f}", flush=True)
+
+    import mujoco
+
+    report = {
+        "benchmark": "envs_mjx env step throughput (auto-reset, random actions, lax.scan)",
+        "device": dev.device_kind,
+        "backend": jax.default_backend(),
+        "cpu_count": os.cpu_count(),
+        "jax_version": jax.__version__,
+        "mujoco_version": mujoco.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": _commit(),
+        "results": results,
+    }
+    if args.out:
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=2)
+        print(f"wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

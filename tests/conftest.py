@@ -1,0 +1,38 @@
+"""Shared pytest fixtures."""
+
+from __future__ import annotations
+
+import pytest
+
+# XLA:CPU backend optimisation off: MJX steps compile ~2x faster (14 s -> 7 s on 2 cores) and
+# run ~3x slower, the right trade for tests that run a few hundred steps.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+@pytest.fixture(scope="session")
+def fast_jit():
+    """``fast_jit(fn)``: ``jax.jit`` with :data:`FAST_COMPILE` options."""
+    import jax
+
+    def jit(fn):
+        return jax.jit(fn, compiler_options=FAST_COMPILE)
+
+    return jit
+
+
+@pytest.fixture(scope="session")
+def jitted_env(fast_jit):
+    """``jitted_env(task, **overrides)`` -> ``(env, jit(reset), jit(step))``, built once per
+    (task, overrides) in the session: MJX steps take 10-40 s to compile on 2 CPU cores."""
+    import envs_mjx
+
+    cache: dict = {}
+
+    def get(task: str, **overrides):
+        key = (task, tuple(sorted(overrides.items())))
+        if key not in cache:
+            env = envs_mjx.make(task, **overrides)
+            cache[key] = (env, fast_jit(env.reset), fast_jit(env.step))
+        return cache[key]
+
+    return get
