@@ -50,6 +50,9 @@ from seqwm_jax.world_model import WorldModel
 
 Params = Any
 _EMPTY = np.zeros((0,), np.float32)  # a zero-width network input (a folded-away operand)
+# The horizon scans are unrolled (H is small): 6-7% lower latency on H100/H200, no slower
+# compile. Unrolling the agent scan or the MPPI loop made it slower (docs/DECISIONS.md).
+_UNROLL_H = True
 
 
 # --------------------------------------------------------------------------- state and info
@@ -134,32 +137,22 @@ def _shift(x: jax.Array, axis: int = 0) -> jax.Array:
 
 @functools.cache
 def _lowpass_matrix(length: int, cutoff_ratio: float) -> np.ndarray:
-    """The first-order Butterworth low-pass (App. A.2) on ``length`` samples as a matrix ``F``,
-    ``y = F @ x``, built in float64 from the difference equation
+    """:func:`seqwm_jax.math.lowpass_filter` on ``length`` samples as a matrix: ``y = F @ x``.
 
-        y[h] = (1 - β)/2 (x[h] + x[h-1]) + β y[h-1],   β = (1 - tan(π f_c/f_s)) / (1 + tan(·)),
-
-    started at rest on the first sample (``x[-1] = y[-1] = x[0]``, as ``math.lowpass_filter``).
-    This is the bilinear transform of the paper's H(s) = 2πf_c / (s + 2πf_c): DC gain 1 and
-    -3 dB at f_c. The printed Eq. 10 (and SPEC §2.3) has ``- β y[h-1]``, which with that β
-    gives a DC gain of (1-β)/(1+β) (0.73 at f_c/f_s = 0.2), not a Butterworth response; see
-    docs/DECISIONS.md. The filter is linear (its initial state too), so the matrix is exact;
-    one tiny matmul then replaces a sequential scan over the horizon in every iteration.
+    The first-order Butterworth low-pass of App. A.2, ``y[h] = (1-β)/2 (x[h] + x[h-1]) +
+    β y[h-1]`` started at rest on ``x[0]`` (sign and initial state: docs/DECISIONS.md), is
+    linear, its initial state included, so filtering the identity gives its operator exactly.
+    One tiny matmul then replaces a sequential scan over the horizon in every iteration.
     """
     beta = sm.butterworth_beta(cutoff_ratio)
-    c = 0.5 * (1.0 - beta)
-    x = np.eye(length)  # column k: an impulse at step k
-    y = np.zeros_like(x)
-    x_prev, y_prev = x[0], x[0]
-    for h in range(length):  # numpy, once per (length, cutoff), never inside a trace
-        y[h] = c * (x[h] + x_prev) + beta * y_prev
-        x_prev, y_prev = x[h], y[h]
-    return y.astype(np.float32)
+    with jax.ensure_compile_time_eval():  # a constant, also when first built inside a trace
+        return np.asarray(sm.lowpass_filter(jnp.eye(length), beta, axis=0), np.float32)
 
 
 def filter_noise(noise: jax.Array, cutoff_ratio: float | None, axis: int = -2) -> jax.Array:
-    """Low-pass filters sampling noise along its time ``axis`` (App. A.2, see
-    :func:`_lowpass_matrix`); ``cutoff_ratio=None`` returns it unchanged."""
+    """Low-pass filters sampling noise along its time ``axis`` (App. A.2); the same result as
+    ``math.lowpass_filter(noise, butterworth_beta(cutoff_ratio), axis)``, as one matmul.
+    ``cutoff_ratio=None`` returns the noise unchanged."""
     if cutoff_ratio is None:
         return noise
     f = jnp.asarray(_lowpass_matrix(noise.shape[axis], float(cutoff_ratio)))
@@ -184,8 +177,8 @@ class _AgentModel(NamedTuple):
     first_step: a (N, A) -> (ẑ_1 (N, d_z), r̂_0 (N,)) from z0 at h = 0.
     step:       (ctx_h, z (N, d_z), a (N, A)) -> (ẑ' (N, d_z), r̂ (N,)).
     pi:         (ctx_h, z (N, d_z), key) -> (sampled action (N, A), mean action (N, A)).
-    q:          (z (N, d_z), a (N, A)) -> Q̂ (N,) at h = H, the average of two heads chosen
-                once per agent and control step.
+    q:          (z (N, d_z), a (N, A)) -> Q̂ (N,) at h = H, the average of two random heads
+                chosen once per agent and control step.
     """
 
     z0: jax.Array
@@ -196,10 +189,21 @@ class _AgentModel(NamedTuple):
     q: Any
 
 
+def _two_heads(key: jax.Array, num_q: int) -> jax.Array:
+    """Two distinct critic heads, uniformly at random (as ``WorldModel.q_value``): ``(2,)``."""
+    k1, k2 = jax.random.split(key)
+    first = jax.random.randint(k1, (), 0, num_q)
+    return jnp.stack([first, (first + jax.random.randint(k2, (), 1, num_q)) % num_q])
+
+
 def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
                    key: jax.Array) -> _AgentModel:
     """Through the public WorldModel methods with the full message input (any compatible
-    object; also the reference the folded model is tested against). ``e``: (H+1, msg)."""
+    object; also the reference the folded model is tested against). ``e``: (H+1, msg).
+
+    With a ``Q`` method (all heads) the terminal value averages the planner's two heads
+    (:func:`_two_heads`), the same as the folded model; otherwise ``q_value(key)``.
+    """
     z0 = wm.encode(p, obs)
 
     def step(e_h, z, a):
@@ -209,8 +213,14 @@ def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
         a, info = wm.pi(p, z, e_h, k)
         return a, info["mean"]
 
-    def q(z, a):
-        return wm.q_value(p["critic"], z, a, e[-1], key, reduce="avg")
+    if hasattr(wm, "Q"):
+        heads = _two_heads(key, wm.cfg.num_q)
+
+        def q(z, a):
+            return jnp.mean(wm.to_scalar(wm.Q(p["critic"], z, a, e[-1])[heads]), axis=0)
+    else:
+        def q(z, a):
+            return wm.q_value(p["critic"], z, a, e[-1], key, reduce="avg")
 
     return _AgentModel(z0, e, lambda a: step(e[0], z0, a), step, pi, q)
 
@@ -285,8 +295,8 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
         a, info = wm.pi(pa, z, _EMPTY, k)
         return a, info["mean"]
 
-    # Terminal Q: the same two random heads as WorldModel.q_value(key), and only those two.
-    heads = jax.random.choice(key, wm.cfg.num_q, (2,), replace=False)
+    # Terminal Q: two random heads (fixed for this agent and step), and only those two run.
+    heads = _two_heads(key, wm.cfg.num_q)
     critic = jax.tree.map(lambda x: x[heads], p["critic"])
     crit_path, crit = _first_dense(critic)
     crit_k = crit["kernel"]                                         # (2, in, mlp)
@@ -332,32 +342,28 @@ def _sequence_values(model: _AgentModel, actions: jax.Array, discount: jax.Array
         return (z, ret + disc * r, disc * discount), None
 
     xs = (_tree_slice(model.ctx, 1, horizon), jnp.swapaxes(actions[:, 1:], 0, 1))
-    (z, ret, disc), _ = jax.lax.scan(body, (z, r0, discount), xs)
+    (z, ret, disc), _ = jax.lax.scan(body, (z, r0, discount), xs, unroll=_UNROLL_H)
     a_term, _ = model.pi(_tree_at(model.ctx, horizon), z, key)
     return ret + disc * model.q(z, a_term)
 
 
-def _actor_rollouts(model: _AgentModel, num: int, horizon: int, discount: jax.Array,
-                    key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``num`` sequences from π^i rolled through the model, and their Eq. 6 values.
+def _actor_rollouts(model: _AgentModel, num: int, horizon: int, key: jax.Array) -> jax.Array:
+    """``num`` action sequences ``(num, H, A)`` sampled from π^i along its own latent rollout.
 
-    Computed once per agent and control step (TD-MPC2): they join every iteration's
-    candidates with fixed values. Returns actions ``(num, H, A)`` and values ``(num,)``.
+    Computed once per agent and control step, as TD-MPC2 does; they join every iteration's
+    candidates and are re-valued with them (one batched pass, fresh terminal-π samples).
     """
-    keys = jax.random.split(key, horizon + 1)
     z0 = jnp.broadcast_to(model.z0, (num, model.z0.shape[-1]))
 
-    def body(carry, xs):
-        z, ret, disc = carry
+    def body(z, xs):
         c, k = xs
         a, _ = model.pi(c, z, k)
-        z, r = model.step(c, z, a)
-        return (z, ret + disc * r, disc * discount), a
+        z, _ = model.step(c, z, a)  # (the last step's ẑ_H is unused)
+        return z, a
 
-    xs = (_tree_slice(model.ctx, 0, horizon), keys[:horizon])
-    (z, ret, disc), actions = jax.lax.scan(body, (z0, jnp.zeros((num,)), jnp.ones(())), xs)
-    a_term, _ = model.pi(_tree_at(model.ctx, horizon), z, keys[horizon])
-    return jnp.swapaxes(actions, 0, 1), ret + disc * model.q(z, a_term)
+    xs = (_tree_slice(model.ctx, 0, horizon), jax.random.split(key, horizon))
+    _, actions = jax.lax.scan(body, z0, xs, unroll=_UNROLL_H)
+    return jnp.swapaxes(actions, 0, 1)
 
 
 def _broadcast(model: _AgentModel, mean: jax.Array, key: jax.Array
@@ -370,17 +376,17 @@ def _broadcast(model: _AgentModel, mean: jax.Array, key: jax.Array
     horizon = mean.shape[0]
 
     def body(z, xs):
-        c, a = xs
-        z, _ = model.step(c, z, a[None])
-        return z, z[0]
+        c, a, h = xs
+        _, pi_mean = model.pi(c, z, key)  # one row: cheap, and one call site fewer to compile
+        a = jnp.where(h < horizon, a[None], pi_mean)
+        z, _ = model.step(c, z, a)
+        return z, (z[0], a[0])
 
-    xs = (_tree_slice(model.ctx, 0, horizon), mean)
-    z, latents = jax.lax.scan(body, model.z0[None], xs)
-    c_term = _tree_at(model.ctx, horizon)
-    _, a_term = model.pi(c_term, z, key)
-    z_last, _ = model.step(c_term, z, a_term)
-    return (jnp.concatenate([latents, z_last], axis=0),
-            jnp.concatenate([mean, a_term], axis=0))
+    plan_actions = jnp.concatenate([mean, mean[-1:]], axis=0)  # step H: the π mean instead
+    xs = (model.ctx, plan_actions, jnp.arange(horizon + 1))
+    _, (latents, actions) = jax.lax.scan(body, model.z0[None], xs,
+                                         unroll=_UNROLL_H)
+    return latents, actions
 
 
 class _AgentPlan(NamedTuple):
@@ -408,19 +414,21 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
     model = _agent_model(wm, p, obs, as_input(msg), k_model)
 
     if cfg.num_pi_trajs > 0:
-        pi_actions, pi_values = _actor_rollouts(model, cfg.num_pi_trajs, horizon, discount,
-                                                k_actor)
+        pi_actions = _actor_rollouts(model, cfg.num_pi_trajs, horizon, k_actor)
+
+    # Every iteration's noise in one draw, low-pass filtered in time (App. A.2): no RNG and
+    # no filter inside the loop body. (K, N_p, H, A); iteration k uses row k.
+    k_noise, k_value = jax.random.split(k_iter)
+    noise = jax.random.normal(k_noise, (cfg.iterations, cfg.num_samples, horizon, a_dim))
+    noise = filter_noise(noise, cfg.cutoff_ratio, axis=2)
+    value_keys = jax.random.split(k_value, cfg.iterations)
 
     def iterate(mean, std, k):
         """One MPPI iteration: sample, evaluate, refit to the weighted elites (Eq. 8)."""
-        k_noise, k_value = jax.random.split(jax.random.fold_in(k_iter, k))
-        eps = jax.random.normal(k_noise, (cfg.num_samples, horizon, a_dim))
-        eps = filter_noise(eps, cfg.cutoff_ratio, axis=1)  # App. A.2: smooth in time
-        actions = jnp.clip(mean + std * eps, -1.0, 1.0)
-        values = _sequence_values(model, actions, discount, k_value)
+        actions = jnp.clip(mean + std * noise[k], -1.0, 1.0)
         if cfg.num_pi_trajs > 0:
             actions = jnp.concatenate([actions, pi_actions], axis=0)
-            values = jnp.concatenate([values, pi_values], axis=0)
+        values = _sequence_values(model, actions, discount, value_keys[k])  # (N_p + N_a,)
         values = jnp.nan_to_num(values, nan=-jnp.inf)  # a NaN sample never becomes an elite
         elite_values, idx = jax.lax.top_k(values, cfg.num_elites)
         elites = actions[idx]                                          # (M, H, A)

@@ -25,6 +25,16 @@ H, A = 3, 2
 TRACES = {"n": 0}  # Bowl.encode runs only while plan is being traced
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fast_compiles():
+    """Tiny sizes: XLA's optimisations cost far more compile time than they save at run time
+    (about half the compile time of every planner variant here). Restored afterwards."""
+    prev = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", prev)
+
+
 @dataclass(frozen=True)
 class BowlCfg:
     latent_dim: int
@@ -70,7 +80,7 @@ class Bowl:
 TARGET = np.array([[0.5, -0.3], [0.7, 0.1], [-0.6, 0.2]], np.float32)  # a*_h, h = 0..2
 
 
-def bowl(n=2, msg_gain=0.0):
+def bowl(n=3, msg_gain=0.0):
     wm = Bowl(BowlCfg(H + 1), EnvSpec(n, 4, A, 100), msg_gain=msg_gain)
     params = {"target": jnp.asarray(np.stack([TARGET] * n)), "critic": jnp.zeros((n, 1))}
     return wm, params, jnp.zeros((n, 4))
@@ -143,7 +153,7 @@ def test_converges_to_known_optimum_and_more_iterations_help():
         st = init_planner_state(wm, cfg)
         acts, _, info = jax.vmap(partial(plan, wm, cfg, params, st, obs),
                                  in_axes=(0, None))(keys, 0.99)
-        assert acts.shape == (24, 2, A)
+        assert acts.shape == (24, 3, A)
         assert np.all(np.asarray(info.iterations) == k)
         errors[k] = float(jnp.mean(jnp.abs(acts - TARGET[0])))
     assert errors[6] < 0.08, errors
@@ -165,6 +175,8 @@ def test_filter_matches_float64_difference_equation():
             xp, yp = x[:, h].astype(np.float64), ref[:, h]
         got = np.asarray(filter_noise(jnp.asarray(x), ratio, axis=1))
         np.testing.assert_allclose(got, ref, atol=2e-5)
+        np.testing.assert_allclose(sm.lowpass_filter(jnp.asarray(x), beta, axis=1), ref,
+                                   atol=2e-5)
         const = np.asarray(filter_noise(jnp.full((64, 2), 0.7), ratio, axis=0))
         np.testing.assert_allclose(const, 0.7, atol=1e-5)  # steady-state (DC) gain 1
         # -3 dB at the cutoff: a long sinusoid at f_c comes out scaled by 1/sqrt(2).
@@ -193,12 +205,12 @@ def test_kl_early_stop():
         cfg = bcfg(kl_threshold=eta)
         _, _, info = plan(wm, cfg, params, init_planner_state(wm, cfg), obs,
                           jax.random.key(0), 0.99)
-        np.testing.assert_array_equal(info.iterations, [expect, expect])
+        np.testing.assert_array_equal(info.iterations, [expect] * 3)
         assert np.all(np.isfinite(info.kl))
 
 
 def test_exec_drop_uses_cache():
-    wm, params, obs = bowl(n=3, msg_gain=0.1)
+    wm, params, obs = bowl()
     pred = np.tril(np.ones((3, 3)), -1).astype(bool)         # [i, j]: j precedes i
     order = jnp.array([2, 0, 1])
     pos = np.argsort(np.asarray(order))
@@ -292,7 +304,7 @@ def test_folded_fast_path_equals_public_methods(team):
         out = []
         for make in (_folded_model, _generic_model):
             m = make(WM, p, obs, e, k)
-            out.append((_sequence_values(m, acts, 0.9, k), _actor_rollouts(m, 4, H, 0.9, k),
+            out.append((_sequence_values(m, acts, 0.9, k), _actor_rollouts(m, 4, H, k),
                         _broadcast(m, acts[0], k)))
         return out
 
