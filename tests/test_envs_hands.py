@@ -136,18 +136,18 @@ def test_finger_targets_close_and_open_the_finger_joints(over):
 
 
 def _success_after_setting(task: str, joint: str, values, fast_jit) -> list[float]:
-    """Reset ``task``, set ``joint``'s qpos to each value, report the task's success."""
+    """Set ``task``'s ``joint`` to each value (spawn pose otherwise), report its success."""
     env = envs_mjx.make(task, auto_reset=False)
-    state = fast_jit(env.reset)(jax.random.PRNGKey(0))
+    data0 = env.unwrapped._data0  # qpos0: the spawn pose (objects closed)
+    info = {"last_action": jnp.zeros(env.action_shape)}
     adr = env.mj_model.joint(joint).qposadr[0]
 
     @fast_jit
     def success(qpos):
-        data = mjx.kinematics(env.mjx_model, state.data.replace(qpos=qpos))
-        tr = env._evaluate(state.data, data, state.info, {})
-        return jnp.asarray(tr.success, jnp.float32)
+        data = mjx.kinematics(env.mjx_model, data0.replace(qpos=qpos))
+        return jnp.asarray(env._evaluate(data0, data, info, {}).success, jnp.float32)
 
-    return [float(success(state.data.qpos.at[adr].set(v))) for v in values]
+    return [float(success(data0.qpos.at[adr].set(v))) for v in values]
 
 
 @pytest.mark.slow

@@ -69,6 +69,14 @@ BOTTLE_TILT = -0.7  # about y
 class BottleCapConfig(HandsConfig):
     """BottleCap options (defaults: Bi-DexHands' ShadowHandBottleCap.yaml)."""
 
+    randomize: bool = False
+    """Bi-DexHands resets this task deterministically; True adds the ``reset_*`` noise."""
+    reset_object_noise: float = 0.01
+    """Bottle position noise at reset when ``randomize``, m (uniform, along the bottle axis
+    and along y: in the plane of hand 1's palm)."""
+    reset_dof_noise: float = 0.1
+    """Joint-position noise at reset when ``randomize`` (fraction of the half range)."""
+
     base_force: float = 1.0 / 60.0 * 0.1 * 1e5
     """Base force at |a| = 1, N."""
     base_torque: float = 1.0 / 60.0 * 0.1 * 1e3
@@ -189,9 +197,12 @@ class BottleCap(HandsEnv):
         a = self._bottle_qadr
         pos = jnp.asarray(BOTTLE_POS, jnp.float32)
         if cfg.randomize and cfg.reset_object_noise > 0:
-            pos = pos + cfg.reset_object_noise * jax.random.uniform(
-                key, (3,), minval=-1.0, maxval=1.0
-            )
+            # In the plane of hand 1's palm only (along the bottle axis and along y), so the
+            # bottle never starts inside the palm.
+            u = cfg.reset_object_noise * jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
+            axis = jnp.asarray(assets.axis_angle_quat((0, 1, 0), BOTTLE_TILT), jnp.float32)
+            axis = quat_rotate(axis, jnp.array([0.0, 0.0, 1.0]))
+            pos = pos + u[0] * axis + u[1] * jnp.array([0.0, 1.0, 0.0])
         qpos = qpos.at[a : a + 3].set(pos)
         qpos = qpos.at[a + 3 : a + 7].set(
             jnp.asarray(assets.axis_angle_quat((0, 1, 0), BOTTLE_TILT), jnp.float32)

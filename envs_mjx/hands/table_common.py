@@ -37,6 +37,13 @@ PLACEMENTS = (
 class TableTaskConfig(HandsConfig):
     """Options shared by Pen and Scissors (defaults: their Bi-DexHands yaml files)."""
 
+    randomize: bool = False
+    """Bi-DexHands resets these tasks deterministically; True adds the ``reset_*`` noise."""
+    reset_object_noise: float = 0.02
+    """Object position noise in the table plane at reset when ``randomize``, m."""
+    reset_dof_noise: float = 0.1
+    """Joint-position noise at reset when ``randomize`` (fraction of the half range)."""
+
     base_force: float = 1.0 / 60.0 * 0.5 * 1e5
     """Base force at |a| = 1, N."""
     base_torque: float = 1.0 / 60.0 * 0.1 * 1e3
