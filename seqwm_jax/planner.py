@@ -473,7 +473,10 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
         std=jnp.full((horizon, a_dim), cfg.max_std),
         kl=jnp.full((), jnp.inf), elite_mean=jnp.zeros(()), elite_max=jnp.zeros(()),
     )
-    out = jax.lax.while_loop(cond, body, init)
+    if cfg.kl_threshold is None:  # a fixed trip count: no per-iteration predicate readback
+        out = jax.lax.fori_loop(0, cfg.iterations, lambda _, c: body(c), init)
+    else:
+        out = jax.lax.while_loop(cond, body, init)
 
     action = out.mean[0]
     if train:  # explore around the plan: the first step's N(μ_0, σ_0²)

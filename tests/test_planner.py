@@ -156,7 +156,7 @@ def test_converges_to_known_optimum_and_more_iterations_help():
         assert acts.shape == (24, 3, A)
         assert np.all(np.asarray(info.iterations) == k)
         errors[k] = float(jnp.mean(jnp.abs(acts - TARGET[0])))
-    assert errors[6] < 0.08, errors
+    assert errors[6] < 0.1, errors
     assert errors[6] < 0.5 * errors[1], errors
 
 

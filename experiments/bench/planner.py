@@ -1,0 +1,283 @@
+"""Planner benchmark (SPEC §5): latency, batched throughput, latency vs agents, KL early stop.
+
+Times the jitted :func:`seqwm_jax.plan` (medians of repeated calls after warm-up, each call
+waited on with ``block_until_ready``; the planner state is fed back so warm starts and caches
+are live) and writes a JSON record with the device, jax version, date, commit and the FLOPs
+per team-step implied by the network sizes.
+
+    python -m experiments.bench.planner            # CPU: smoke sizes; GPU: smoke + paper
+    python -m experiments.bench.planner --smoke    # the quick CPU check
+    python -m experiments.bench.planner --sizes paper --teams 1 64 1024
+
+FLOPs count matrix products only (2 per multiply-add), for two Q heads:
+``dense`` applies every network to the full input ``[z, a, e]`` of every sample (Eq. 6 as
+written); ``executed`` is what the planner runs after folding the sample-independent inputs
+(the message, and ``z_0`` at ``h = 0``) into first-layer biases. Parameters are random (reward
+and critic heads perturbed away from their zero init), so iterations under a KL threshold show
+the mechanism and its cost, not a trained model's convergence; the return lost to early
+stopping (the paper's App. C.2 figure) needs a trained agent and is not measured here.
+The JSON is rewritten after every row, so a run cut short keeps what it measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import statistics
+import subprocess
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from seqwm_jax.config import PlannerConfig, WorldModelConfig
+from seqwm_jax.planner import init_planner_state, plan
+from seqwm_jax.world_model import EnvSpec, WorldModel
+
+SIZES = {
+    # paper App. B Tables 1-2: N=512+24, H=3, K=6, M=64, d_z=512, MLP 512, 5 Q heads.
+    "paper": (WorldModelConfig(),
+              PlannerConfig(horizon=3, iterations=6, num_samples=512, num_pi_trajs=24,
+                            num_elites=64)),
+    # the smoke preset's sizes.
+    "smoke": (WorldModelConfig(latent_dim=32, mlp_dim=64, num_enc_layers=1, num_q=2,
+                               num_bins=21),
+              PlannerConfig(horizon=3, iterations=3, num_samples=64, num_pi_trajs=8,
+                            num_elites=16)),
+}
+
+
+# ----------------------------------------------------------------------------- FLOPs
+def _mlp(inp: int, width: int, out: int, hidden: int = 2) -> int:
+    """Multiply-adds of ``hidden`` width-``width`` layers then an output layer."""
+    return inp * width + (hidden - 1) * width * width + width * out
+
+
+def team_step_flops(wcfg: WorldModelConfig, spec: EnvSpec, pcfg: PlannerConfig,
+                    iterations: float | None = None) -> dict[str, float]:
+    """FLOPs of one planning step of one team (all agents), dense and as executed."""
+    n, o, a = spec.num_agents, spec.obs_size, spec.action_size
+    d, w, bins, h = wcfg.latent_dim, wcfg.mlp_dim, wcfg.num_bins, pcfg.horizon
+    e = n * (d + a + 1)                      # message width
+    k = pcfg.iterations if iterations is None else iterations
+    enc = _mlp(o, w, d, wcfg.num_enc_layers - 1) if wcfg.num_enc_layers > 1 else o * d
+
+    def per_sample(first_za: int, za: int, z: int) -> tuple[int, int]:
+        """(MPPI sample, actor rollout) multiply-adds given the first-layer input widths."""
+        dyn_rew = lambda i: _mlp(i, w, d) + _mlp(i, w, bins)  # noqa: E731
+        terminal = _mlp(z, w, 2 * a) + 2 * _mlp(za, w, bins)  # π at ẑ_H, two Q heads
+        sample = dyn_rew(first_za) + (h - 1) * dyn_rew(za) + terminal
+        rollout = h * (_mlp(z, w, 2 * a) + dyn_rew(za)) + terminal
+        return sample, rollout
+
+    out = {}
+    for name, (first_za, za, z, fold) in {
+        "dense": (d + a + e, d + a + e, d + e, 0),
+        # folded: e_h W_e per step for dynamics, reward, actor; e_H for 2 critic heads; z_0.
+        "executed": (a, d + a, d, (h + 1) * 3 * e * w + 2 * e * w + 2 * d * w),
+    }.items():
+        sample, rollout = per_sample(first_za, za, z)
+        bcast = (h + 1) * _mlp(za, w, d) + _mlp(z, w, 2 * a)
+        per_agent = (enc + fold + pcfg.num_pi_trajs * rollout + k * pcfg.num_samples * sample
+                     + bcast)
+        out[name] = 2.0 * n * per_agent
+    return out
+
+
+# ----------------------------------------------------------------------------- setup
+def make_params(wm: WorldModel, key: jax.Array):
+    """init_team with the zero-initialised output heads perturbed (so values differ)."""
+
+    @jax.jit
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        params = wm.init_team(k1)
+        leaves, tree = jax.tree.flatten(params)
+        keys = jax.random.split(k2, len(leaves))
+        leaves = [jnp.where(jnp.all(x == 0), 0.3 * jax.random.normal(kk, x.shape), x)
+                  for x, kk in zip(leaves, keys, strict=True)]
+        return jax.tree.unflatten(tree, leaves)
+
+    return init(key)
+
+
+def _median_ms(fn, carry, reps: int, warmup: int):
+    """Median wall time (ms) of ``carry = fn(carry)``, each call waited on."""
+    for _ in range(warmup):
+        carry = jax.block_until_ready(fn(carry))
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        carry = jax.block_until_ready(fn(carry))
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times), carry
+
+
+_CACHE: dict = {}
+
+
+def _setup(size: str, n: int, teams: int, pcfg: PlannerConfig, args):
+    """(world model, params, obs, state, jitted step) for a configuration, built once."""
+    key = (size, n, teams, pcfg, args.train, args.obs_size, args.action_size)
+    if key in _CACHE:
+        return _CACHE[key]
+    wcfg = SIZES[size][0]
+    spec = EnvSpec(n, args.obs_size, args.action_size, 300)
+    wm = WorldModel(wcfg, spec)
+    pkey = ("params", size, n, args.obs_size, args.action_size)
+    if pkey not in _CACHE:
+        _CACHE[pkey] = make_params(wm, jax.random.key(0))
+    b = max(teams, 1)
+    obs = jax.random.normal(jax.random.key(1), (b, n, spec.obs_size))
+    state = init_planner_state(wm, pcfg, batch_shape=(b,))
+    one = partial(plan, wm, pcfg, train=args.train)
+    if teams == 0:  # one unbatched team: plan itself (its own jit)
+        obs, state = obs[0], jax.tree.map(lambda x: x[0], state)
+        step = lambda p, s, o, k: one(p, s, o, k, 0.99)  # noqa: E731
+    else:
+        step = jax.jit(jax.vmap(lambda p, s, o, k: one(p, s, o, k, 0.99),
+                                in_axes=(None, 0, 0, 0)))
+    _CACHE[key] = (wm, _CACHE[pkey], obs, state, step)
+    return _CACHE[key]
+
+
+def bench_one(size: str, n: int, teams: int, pcfg_over: dict, args) -> dict:
+    """Times one configuration; ``teams`` = 0 means one unbatched team."""
+    wcfg, pcfg = SIZES[size]
+    pcfg = dataclasses.replace(pcfg, **pcfg_over)
+    wm, params, obs, state, step = _setup(size, n, teams, pcfg, args)
+    b = max(teams, 1)
+
+    def call(carry):
+        state, key, iters = carry
+        key, sub = jax.random.split(key)
+        keys = sub if teams == 0 else jax.random.split(sub, b)
+        _, state, info = step(params, state, obs, keys)
+        return state, key, iters + jnp.mean(info.iterations)  # stays on the device
+
+    start = time.perf_counter()
+    carry = jax.block_until_ready(call((state, jax.random.key(2), jnp.zeros(()))))
+    compile_s = time.perf_counter() - start  # ~0 when an earlier section compiled it
+    ms, (_, _, iters) = _median_ms(call, carry, args.reps, args.warmup)
+    mean_iters = float(iters) / (1 + args.warmup + args.reps)  # over every call made
+    flops = team_step_flops(wcfg, wm.spec, pcfg, mean_iters)
+    steps_per_s = b / (ms * 1e-3)
+    return {
+        "size": size, "n": n, "teams": teams, "mode": pcfg.mode,
+        "kl_threshold": pcfg.kl_threshold, "ms": ms, "first_call_s": compile_s,
+        "mean_iterations": mean_iters, "team_steps_per_s": steps_per_s,
+        "flops_dense_per_team_step": flops["dense"],
+        "flops_executed_per_team_step": flops["executed"],
+        "tflops_dense": flops["dense"] * steps_per_s / 1e12,
+        "tflops_executed": flops["executed"] * steps_per_s / 1e12,
+    }
+
+
+def matmul_tflops(size: int, reps: int = 10) -> float:
+    """The device's measured fp32 (default precision) matmul rate, TFLOP/s."""
+    x = jax.random.normal(jax.random.key(0), (size, size))
+    f = jax.jit(lambda a: a @ a)
+    ms, _ = _median_ms(lambda c: f(x), None, reps, 2)
+    return 2 * size**3 / (ms * 1e-3) / 1e12
+
+
+# ----------------------------------------------------------------------------- main
+def _table(rows: list[dict], cols: list[str]) -> str:
+    fmt = lambda v: (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    cells = [[fmt(r.get(c)) for c in cols] for r in rows]
+    widths = [max(len(c), *(len(x[i]) for x in cells)) for i, c in enumerate(cols)]
+    line = lambda xs: "  ".join(x.rjust(wd) for x, wd in zip(xs, widths, strict=True))  # noqa: E731
+    return "\n".join([line(cols), line(["-" * wd for wd in widths]), *map(line, cells)])
+
+
+def main() -> None:
+    on_cpu = jax.default_backend() == "cpu"
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true",
+                        help="smoke sizes only, small batches, few repetitions (CPU check)")
+    parser.add_argument("--sizes", nargs="+", choices=sorted(SIZES),
+                        default=["smoke"] if on_cpu else ["smoke", "paper"],
+                        help="latency sizes (throughput / n / KL sweeps use the last)")
+    parser.add_argument("--teams", type=int, nargs="+",
+                        default=[1, 16, 64] if on_cpu else [1, 64, 1024])
+    parser.add_argument("--agents", type=int, nargs="+", default=[2, 3, 4, 5])
+    parser.add_argument("--kl", type=str, nargs="+",
+                        default=["none", "0", "0.1", "0.5", "1", "2", "5"],
+                        help="KL thresholds eta ('none' disables)")
+    parser.add_argument("--obs-size", type=int, default=32)
+    parser.add_argument("--action-size", type=int, default=3)
+    parser.add_argument("--train", action="store_true", help="plan with train=True")
+    parser.add_argument("--reps", type=int, default=30)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--skip", nargs="*", default=[],
+                        choices=["latency", "throughput", "agents", "kl", "matmul"])
+    parser.add_argument("--out", default="experiments/results/bench_planner.json")
+    args = parser.parse_args()
+    if args.smoke:
+        args.sizes, args.teams, args.agents = ["smoke"], [1, 16], [2, 5]
+        args.kl, args.reps = ["none", "0.5", "5"], min(args.reps, 10)
+    big = args.sizes[-1]
+
+    record = {
+        "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+        "jax": jax.__version__, "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "commit": _commit(), "obs_size": args.obs_size, "action_size": args.action_size,
+        "train": args.train, "reps": args.reps,
+        "sizes": {k: {"model": dataclasses.asdict(SIZES[k][0]),
+                      "planner": dataclasses.asdict(SIZES[k][1])} for k in args.sizes},
+        "flops_per_team_step_n2": {
+            k: team_step_flops(SIZES[k][0], EnvSpec(2, args.obs_size, args.action_size, 300),
+                               SIZES[k][1]) for k in args.sizes},
+    }
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+
+    def write() -> None:  # after every row: a run cut short still leaves its numbers
+        with open(args.out, "w") as f:
+            json.dump(record, f, indent=1)
+
+    if "matmul" not in args.skip:
+        record["matmul_tflops_fp32"] = matmul_tflops(1024 if on_cpu else 8192)
+        print(f"matmul fp32 (default precision): {record['matmul_tflops_fp32']:.3g} TFLOP/s")
+        write()
+    cols = ["size", "n", "teams", "mode", "kl_threshold", "ms", "mean_iterations",
+            "team_steps_per_s", "tflops_dense", "tflops_executed", "first_call_s"]
+    plans = {
+        "latency": [(s, 2, 0, {}) for s in args.sizes],
+        "throughput": [(big, 2, t, {}) for t in args.teams],
+        "agents": [(big, n, 0, {"mode": m}) for m in ("blocking_free", "sequential")
+                   for n in args.agents],
+        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)})
+               for k in args.kl],
+    }
+    for name, runs in plans.items():
+        if name in args.skip:
+            continue
+        print(f"\n== {name}", flush=True)
+        rows = record[name] = []
+        for size, n, teams, over in runs:
+            rows.append(bench_one(size, n, teams, over, args))
+            if name == "kl":
+                rows[-1]["time_saved_vs_first"] = 1.0 - rows[-1]["ms"] / rows[0]["ms"]
+            table = _table(rows[-1:], cols).splitlines()
+            print("\n".join(table if len(rows) == 1 else table[-1:]), flush=True)
+            write()
+    print(f"wrote {args.out}")
+
+
+def _commit() -> str:
+    """HEAD, with '+dirty' when the planner's code differs from it."""
+    try:
+        run = lambda *a: subprocess.check_output(["git", *a], text=True,  # noqa: E731
+                                                 stderr=subprocess.DEVNULL).strip()
+        dirty = run("status", "--porcelain", "--", "seqwm_jax", "experiments/bench/planner.py")
+        return run("rev-parse", "--short", "HEAD") + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+if __name__ == "__main__":
+    main()
