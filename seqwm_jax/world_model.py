@@ -125,7 +125,12 @@ class WorldModel:
                 key: jax.Array, reduce: str = "avg") -> jax.Array:
         """Scalar Q from two random heads, averaged ('avg', planning/actor) or min ('min',
         TD targets) as in TD-MPC2: ``-> (...,)``."""
-        heads = jax.random.choice(key, self.cfg.num_q, (2,), replace=False)
+        # Two distinct heads, uniformly: first ~ U{0..Q-1}, second = first + U{1..Q-1} mod Q.
+        # (Same distribution as choice(replace=False), without its sort-based shuffle.)
+        k1, k2 = jax.random.split(key)
+        first = jax.random.randint(k1, (), 0, self.cfg.num_q)
+        second = (first + jax.random.randint(k2, (), 1, self.cfg.num_q)) % self.cfg.num_q
+        heads = jnp.stack([first, second])
         q = self.to_scalar(self.Q(critic, z, a, e)[heads])
         return jnp.min(q, axis=0) if reduce == "min" else jnp.mean(q, axis=0)
 

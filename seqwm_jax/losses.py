@@ -1,0 +1,108 @@
+"""Loss terms of one agent's world model and actor (paper Eq. 3-5; SPEC §2.2; TD-MPC2).
+
+Every function is pure and takes already-computed network outputs, so the sequential update
+(:mod:`seqwm_jax.agent`) only wires networks to losses. Shapes: ``H`` rollout horizon, ``T =
+H + n_step - 1`` transitions of a sub-trajectory, ``B`` batch, ``d`` latent size, ``K`` bins,
+``Q`` critic heads.
+
+Normalisation follows TD-MPC2 (whose coefficients the paper's Table 2 reuses): each term is
+``sum_t rho^t * mean_batch(...)`` divided by the number of time steps (and by the number of
+heads for the value loss), i.e. the paper's ``sum_t rho^t`` up to a constant factor.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from seqwm_jax.world_model import WorldModel
+
+
+def rho_weights(length: int, rho: float) -> jax.Array:
+    """The temporal weights ``rho^t`` of Eq. 3 and Eq. 5, ``(length,)``."""
+    return jnp.power(rho, jnp.arange(length, dtype=jnp.float32))
+
+
+def consistency_loss(z_pred: jax.Array, z_target: jax.Array, rho: float) -> jax.Array:
+    """Latent consistency ``sum_t rho^t ||ẑ_{t+1} - sg(E(o_{t+1}))||^2 / H`` (Eq. 3, dynamics term).
+
+    z_pred:   (H, B, d) rollout latents ẑ_1..ẑ_H (predicted latents fed forward).
+    z_target: (H, B, d) encoded next observations; detached here (sg in Eq. 3).
+    The squared error is averaged over batch *and* latent dims, as TD-MPC2's ``F.mse_loss``.
+    Returns a scalar.
+    """
+    err = jnp.mean(jnp.square(z_pred - jax.lax.stop_gradient(z_target)), axis=(1, 2))  # (H,)
+    return jnp.sum(rho_weights(err.shape[0], rho) * err) / err.shape[0]
+
+
+def reward_loss(wm: WorldModel, logits: jax.Array, reward: jax.Array, rho: float) -> jax.Array:
+    """Reward soft cross-entropy ``sum_t rho^t SoftCE(R̂_t, r_t) / H`` (Eq. 3, reward term).
+
+    logits: (H, B, K) reward logits at the rollout latents; reward: (H, B) team rewards.
+    Returns a scalar.
+    """
+    ce = jnp.mean(wm.soft_ce(logits, reward), axis=1)  # (H,)
+    return jnp.sum(rho_weights(ce.shape[0], rho) * ce) / ce.shape[0]
+
+
+def value_loss(wm: WorldModel, q_logits: jax.Array, td_target: jax.Array,
+               rho: float) -> jax.Array:
+    """Critic soft cross-entropy over all heads ``sum_t rho^t mean_q SoftCE(Q̂^q_t, G_t) / H``
+    (Eq. 3, Q term; TD-MPC2 sums heads and divides by ``H * num_q``).
+
+    q_logits: (Q, H, B, K) every head's logits at the rollout latents and data actions.
+    td_target: (H, B) TD targets ``G_t`` (detached here).
+    Returns a scalar.
+    """
+    ce = wm.soft_ce(q_logits, jax.lax.stop_gradient(td_target)[None])  # (Q, H, B)
+    ce = jnp.mean(ce, axis=(0, 2))  # (H,)
+    return jnp.sum(rho_weights(ce.shape[0], rho) * ce) / ce.shape[0]
+
+
+def n_step_td_target(reward: jax.Array, terminated: jax.Array, bootstrap: jax.Array,
+                     gamma: float, n_step: int) -> jax.Array:
+    """n-step TD targets ``G_t`` for ``t = 0..H-1`` (SPEC §2.2):
+
+        G_t = sum_{k<n} gamma^k  alive_{t,k} r_{t+k}  +  gamma^n  alive_{t,n} Q̄(z_{t+n}, ...)
+        alive_{t,k} = prod_{l<k} (1 - term_{t+l})
+
+    so a termination stops both later rewards and the bootstrap, while a time-out (term = 0)
+    bootstraps through the true final observation. With ``n_step = 1`` this is
+    ``r_t + gamma (1 - term_t) Q̄(z_{t+1}, π(z_{t+1}), e_{t+1})``.
+
+    reward, terminated: (T, B) with ``T = H + n_step - 1``.
+    bootstrap: (H, B) target values at ``z_{t+n}`` (min of 2 random target heads).
+    Returns (H, B), detached.
+    """
+    horizon = bootstrap.shape[0]
+    if reward.shape[0] != horizon + n_step - 1:
+        raise ValueError(f"n_step_td_target: reward has {reward.shape[0]} steps, expected "
+                         f"horizon + n_step - 1 = {horizon + n_step - 1}")
+    idx = jnp.arange(horizon)[:, None] + jnp.arange(n_step)[None, :]  # (H, n)
+    r, cont = reward[idx], 1.0 - terminated[idx]  # (H, n, B)
+    alive = jnp.cumprod(cont, axis=1)  # prod_{l<=k}
+    alive_before = jnp.concatenate([jnp.ones_like(alive[:, :1]), alive[:, :-1]], axis=1)
+    disc = jnp.power(gamma, jnp.arange(n_step, dtype=jnp.float32))[None, :, None]
+    g = jnp.sum(disc * alive_before * r, axis=1) + gamma**n_step * alive[:, -1] * bootstrap
+    return jax.lax.stop_gradient(g)
+
+
+def actor_loss(log_prob: jax.Array, q: jax.Array, scale: jax.Array, entropy_coef: float,
+               rho: float) -> jax.Array:
+    """HASAC actor loss ``sum_t rho^t mean_B[alpha log π(â_t|z_t,e_t) - Q̄(z_t,â_t,e_t)/scale] / L``
+    (paper Eq. 5 with SPEC's sign convention; TD-MPC2's ``update_pi``).
+
+    log_prob: (L, B) log-densities of the reparameterised actions (gradient to the actor).
+    q: (L, B) mean of 2 random online heads at the actor's actions (critic params detached).
+    scale: () running Q scale (detached here).
+    Returns a scalar.
+    """
+    per_t = jnp.mean(entropy_coef * log_prob - q / jax.lax.stop_gradient(scale), axis=1)
+    return jnp.sum(rho_weights(per_t.shape[0], rho) * per_t) / per_t.shape[0]
+
+
+def update_q_scale(scale: jax.Array, q: jax.Array, tau: float) -> jax.Array:
+    """TD-MPC2's RunningScale: EMA (rate ``tau``) of the 5-95 percentile range of ``q``,
+    floored at 1 so small values are never amplified. scale: (), q: (B,) -> ()."""
+    lo, hi = jnp.percentile(jax.lax.stop_gradient(q), jnp.array([5.0, 95.0]))
+    return scale + tau * (jnp.maximum(hi - lo, 1.0) - scale)

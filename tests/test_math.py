@@ -1,0 +1,155 @@
+"""Math helpers and TD-MPC2 layers, against hand-computed values."""
+
+from __future__ import annotations
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from seqwm_jax import math
+from seqwm_jax.networks import MLP, Ensemble, NormedLinear
+
+BINS, VMIN, VMAX = 101, -10.0, 10.0  # the paper's support: bin width 0.2 in symlog space
+
+# Jitted once each: eager mode would compile every primitive separately (slow on CPU).
+two_hot = jax.jit(lambda x: math.two_hot(x, BINS, VMIN, VMAX))
+two_hot_inv = jax.jit(lambda logits: math.two_hot_inv(logits, BINS, VMIN, VMAX))
+soft_ce = jax.jit(lambda logits, t: math.soft_ce(logits, t, BINS, VMIN, VMAX))
+symlog, symexp = jax.jit(math.symlog), jax.jit(math.symexp)
+
+
+def test_symlog_symexp_values_and_round_trip():
+    e = np.e
+    x = jnp.array([-(e**2 - 1), -(e - 1), 0.0, e - 1, e**3 - 1])
+    np.testing.assert_allclose(symlog(x), [-2.0, -1.0, 0.0, 1.0, 3.0], atol=1e-6)
+    y = jnp.array([-1e4, -7.5, -0.3, 0.0, 1e-3, 2.0, 123.4, 1e4])
+    np.testing.assert_allclose(symexp(symlog(y)), y, rtol=1e-5, atol=1e-6)
+
+
+def test_two_hot_hand_computed_split():
+    # symlog(x) = 1.27 -> position (1.27 + 10) / 0.2 = 56.35: bins 56 (centre 1.2) and 57
+    # (centre 1.4) get 0.65 and 0.35 (0.65 * 1.2 + 0.35 * 1.4 = 1.27).
+    x = jnp.expm1(jnp.array(1.27))
+    th = np.asarray(two_hot(x))
+    assert th.shape == (BINS,)
+    centres = np.asarray(math.bin_centers(BINS, VMIN, VMAX))
+    np.testing.assert_allclose(centres[[56, 57]], [1.2, 1.4],
+                               atol=1e-6)
+    np.testing.assert_allclose(th[56], 0.65, atol=1e-5)
+    np.testing.assert_allclose(th[57], 0.35, atol=1e-5)
+    assert np.count_nonzero(th > 1e-7) == 2
+    # A negative value: symlog = -3.9 -> position 30.5, split evenly between bins 30 and 31.
+    th = np.asarray(two_hot(-jnp.expm1(jnp.array(3.9))))
+    np.testing.assert_allclose(th[[30, 31]], [0.5, 0.5], atol=1e-5)
+
+
+def test_two_hot_expectation_is_exact_and_clips():
+    x = jax.random.uniform(jax.random.key(0), (1000,), minval=-2e4, maxval=2e4)
+    x = jnp.concatenate([x, jnp.array([0.0, 1.0, -1.0, 1e-3])])
+    th = two_hot(x)
+    np.testing.assert_allclose(th.sum(-1), 1.0, atol=1e-6)
+    assert float(th.min()) >= 0.0
+    expect = th @ math.bin_centers(BINS, VMIN, VMAX)
+    np.testing.assert_allclose(expect, symlog(x), atol=2e-5)
+    # Beyond the support all mass sits on the edge bin.
+    big = two_hot(jnp.array([1e6, -1e6, jnp.expm1(10.0)]))
+    np.testing.assert_allclose(big[0, -1], 1.0, atol=1e-6)
+    np.testing.assert_allclose(big[1, 0], 1.0, atol=1e-6)
+    np.testing.assert_allclose(big[2, -1], 1.0, atol=1e-5)
+
+
+def test_two_hot_inv_recovers_value():
+    x = jnp.array([-5000.0, -12.0, -0.7, 0.0, 0.25, 3.0, 80.0, 9000.0])
+    logits = jnp.log(two_hot(x))  # -inf outside the two bins
+    np.testing.assert_allclose(two_hot_inv(logits), x, rtol=2e-4,
+                               atol=1e-5)
+
+
+def test_soft_ce_is_minimal_at_the_target():
+    target = jnp.array(2.5)
+    candidates = jnp.linspace(-5.0, 10.0, 301)  # predicted values, step 0.05, 2.5 included
+    logits = jnp.log(two_hot(candidates) + 1e-6)
+    ce = soft_ce(logits, target)
+    assert np.isclose(float(candidates[int(jnp.argmin(ce))]), 2.5, atol=1e-5)
+    # The gradient w.r.t. the logits (softmax - two_hot) vanishes exactly at the target.
+    exact = jnp.log(two_hot(target) + 1e-30)
+    grad = jax.jit(jax.grad(soft_ce))(exact, target)
+    np.testing.assert_allclose(grad, 0.0, atol=1e-6)
+    # Minimum value = entropy of the two-hot target; any perturbation increases the loss.
+    perturbed = exact + 0.1 * jax.random.normal(jax.random.key(1), exact.shape)
+    assert float(soft_ce(perturbed, target)) > float(soft_ce(exact, target))
+
+
+def test_simnorm_groups_sum_to_one():
+    x = 3.0 * jax.random.normal(jax.random.key(0), (4, 5, 32))
+    y = math.simnorm(x, 8)
+    assert y.shape == x.shape
+    groups = y.reshape(4, 5, 4, 8)
+    np.testing.assert_allclose(groups.sum(-1), 1.0, atol=1e-6)
+    assert float(y.min()) > 0.0
+    # Each group is the softmax of its own 8 features.
+    np.testing.assert_allclose(groups[0, 0, 1], jax.nn.softmax(x[0, 0, 8:16]), atol=1e-6)
+
+
+def test_tanh_squash_log_prob_is_change_of_variables():
+    u = jnp.array([[0.3, -1.2]])  # pre-squash sample, mean 0, log_std 0 -> eps = u
+    log_prob = math.gaussian_log_prob(u, jnp.zeros_like(u))
+    _, a, log_prob_a = math.tanh_squash(jnp.zeros_like(u), u, log_prob)
+    normal = -0.5 * u**2 - 0.5 * np.log(2 * np.pi)
+    expected = np.sum(normal - np.log(1 - np.tanh(u) ** 2 + 1e-6))
+    np.testing.assert_allclose(a, np.tanh(u), atol=1e-6)
+    np.testing.assert_allclose(log_prob_a[0], expected, atol=1e-4)
+
+
+# ------------------------------------------------------------------ TD-MPC2 layers
+def test_normed_linear_is_linear_layernorm_mish():
+    layer = NormedLinear(16)
+    x = jax.random.normal(jax.random.key(0), (5, 7))
+    params = jax.jit(layer.init)(jax.random.key(1), x)["params"]
+    assert params["Dense_0"]["kernel"].shape == (7, 16)
+    assert set(params) == {"Dense_0", "LayerNorm_0"}
+    h = x @ params["Dense_0"]["kernel"] + params["Dense_0"]["bias"]
+    h = (h - h.mean(-1, keepdims=True)) / jnp.sqrt(h.var(-1, keepdims=True) + 1e-6)
+    expected = jax.nn.mish(h * params["LayerNorm_0"]["scale"] + params["LayerNorm_0"]["bias"])
+    out = jax.jit(layer.apply)({"params": params}, x)
+    assert out.shape == (5, 16)
+    np.testing.assert_allclose(out, expected, atol=1e-5)
+
+
+def test_dropout_only_in_train_mode():
+    mlp = MLP((32, 32), 8, dropout=0.5)
+    x = jax.random.normal(jax.random.key(0), (6, 7))
+    params = jax.jit(mlp.init)(jax.random.key(1), x)["params"]
+    evaluate = jax.jit(lambda p, x: mlp.apply({"params": p}, x))
+    eval_a, eval_b = evaluate(params, x), evaluate(params, x)
+    np.testing.assert_array_equal(eval_a, eval_b)
+    train = jax.jit(lambda p, x, k: mlp.apply({"params": p}, x, True, rngs={"dropout": k}))(
+        params, x, jax.random.key(2))
+    assert train.shape == eval_a.shape == (6, 8)
+    assert not np.allclose(train, eval_a)
+    with pytest.raises(flax.errors.InvalidRngError):  # train mode needs a dropout key
+        jax.eval_shape(lambda p, x: mlp.apply({"params": p}, x, True), params, x)
+    # No dropout configured: train and eval agree without any key.
+    plain = MLP((32, 32), 8)
+    p2 = jax.jit(plain.init)(jax.random.key(1), x)["params"]
+    both = jax.jit(lambda p, x: (plain.apply({"params": p}, x, True),
+                                 plain.apply({"params": p}, x)))(p2, x)
+    np.testing.assert_array_equal(*both)
+
+
+def test_mlp_and_ensemble_shapes():
+    x = jnp.ones((3, 4, 10))
+    enc = MLP((32,), 16, "simnorm", simnorm_dim=8)
+    z = jax.jit(lambda k, x: enc.apply(enc.init(k, x), x))(jax.random.key(0), x)
+    assert z.shape == (3, 4, 16)
+    np.testing.assert_allclose(z.reshape(3, 4, 2, 8).sum(-1), 1.0, atol=1e-6)
+    ens = Ensemble(5, (32, 32), 21, dropout=0.01)
+    params = jax.jit(ens.init)(jax.random.key(0), x)
+    out = jax.jit(ens.apply)(params, x)
+    assert out.shape == (5, 3, 4, 21)
+    np.testing.assert_array_equal(out, 0.0)  # zero-initialised heads (TD-MPC2)
+    kernels = params["params"]["VmapMLP_0"]["NormedLinear_0"]["Dense_0"]["kernel"]
+    assert kernels.shape == (5, 10, 32)
+    assert not np.allclose(kernels[0], kernels[1])  # independent heads

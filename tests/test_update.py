@@ -1,0 +1,292 @@
+"""Losses and the jitted sequential update (paper §4.1, Eq. 3-5; SPEC §2.2).
+
+Most tests share one compiled ``update`` (seq mode) on a small synthetic 2-agent system in which
+agent 1's next state depends strongly on agent 0's action (not on anything agent 1 observes);
+the last test trains seq, dec and cen models on it (the paper's Fig. 6 in miniature).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from seqwm_jax import agent as A
+from seqwm_jax import losses
+from seqwm_jax.config import Config, UpdateConfig, WorldModelConfig
+from seqwm_jax.types import Batch
+from seqwm_jax.world_model import EnvSpec, WorldModel
+
+SPEC = EnvSpec(num_agents=2, obs_size=4, action_size=2, episode_length=50)
+UCFG = UpdateConfig(batch_size=64, horizon=3, lr=3e-3)
+T = UCFG.horizon + UCFG.n_step - 1
+
+
+def model_cfg(mode: str) -> WorldModelConfig:
+    return WorldModelConfig(latent_dim=16, mlp_dim=32, num_q=2, num_bins=41, message_mode=mode)
+
+
+# ---------------------------------------------------------------- synthetic system
+def simulate(rng: np.random.Generator, batch: int, steps: int = T) -> Batch:
+    """Two agents with states s^0, s^1 in R^2 and random actions in [-1, 1]^2:
+
+        s^0' = 0.8 s^0 + 0.3 a^0
+        s^1' = 0.5 s^1 + 0.6 a^0 + (0, 0.3) * a^1      (driven by agent 0's action)
+        r    = 2 s^1'_x
+
+    Both agents observe both states (o^0 = (s^0, s^1), o^1 = (s^1, s^0)); agent 0's action is
+    i.i.d., so agent 1 can predict its next state and the reward only from the message.
+    """
+    s = rng.uniform(-1, 1, (batch, 2, 2))
+    a = rng.uniform(-1, 1, (steps, batch, 2, 2))
+    states, rewards = [s], []
+    for t in range(steps):
+        s0 = 0.8 * s[:, 0] + 0.3 * a[t, :, 0]
+        s1 = 0.5 * s[:, 1] + 0.6 * a[t, :, 0] + np.array([0.0, 0.3]) * a[t, :, 1]
+        s = np.stack([s0, s1], axis=1)
+        states.append(s)
+        rewards.append(2.0 * s1[:, 0])
+    st = np.stack(states)  # (T+1, B, 2, 2)
+    obs = np.stack([np.concatenate([st[:, :, 0], st[:, :, 1]], -1),
+                    np.concatenate([st[:, :, 1], st[:, :, 0]], -1)], axis=2)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return Batch(obs=f32(obs), action=f32(a), reward=f32(np.stack(rewards)),
+                 terminated=jnp.zeros((steps, batch), jnp.float32))
+
+
+@functools.cache
+def world_model(mode: str) -> WorldModel:
+    return WorldModel(model_cfg(mode), SPEC)
+
+
+@pytest.fixture(scope="module")
+def state0():
+    """The initial team state; it does not depend on the message mode, so every mode's model
+    starts from the same parameters (and make_agent compiles once)."""
+    wm, state = A.make_agent(Config(model=model_cfg("seq"), update=UCFG), SPEC,
+                             jax.random.key(0))
+    assert wm == world_model("seq")
+    return state
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return simulate(np.random.default_rng(0), UCFG.batch_size)
+
+
+def run(mode: str, state, batch, key):
+    return A.update(world_model(mode), UCFG, state, batch, key)
+
+
+def agent_slice(tree, i):
+    return jax.tree.map(lambda x: np.asarray(x[i]), tree)
+
+
+def trees_equal(a, b) -> bool:
+    return all(np.array_equal(x, y)
+               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+def key_with_first_agent(first: int) -> jax.Array:
+    """A key whose random order starts with ``first`` (the update draws the permutation from
+    the first of three subkeys)."""
+    for seed in range(100):
+        key = jax.random.key(seed)
+        if int(jax.random.permutation(jax.random.split(key, 3)[0], 2)[0]) == first:
+            return key
+    raise AssertionError
+
+
+# ----------------------------------------------------------------------- loss terms
+def test_n_step_td_target_hand_computed():
+    reward = jnp.array([[1.0], [2.0], [3.0], [4.0]])  # T = 4 = H + n - 1 with H = 2, n = 3
+    boot = jnp.array([[10.0], [20.0]])  # target values at z_{t+3}
+    none = jnp.zeros((4, 1))
+    g = losses.n_step_td_target(reward, none, boot, 0.5, 3)  # a time-out bootstraps
+    np.testing.assert_allclose(g[:, 0], [1 + 1 + 0.75 + 1.25, 2 + 1.5 + 1 + 2.5])
+    term = none.at[2].set(1.0)  # o_3 terminal: no reward after it, no bootstrap through it
+    g = losses.n_step_td_target(reward, term, boot, 0.5, 3)
+    np.testing.assert_allclose(g[:, 0], [1 + 1 + 0.75, 2 + 1.5])
+    g1 = losses.n_step_td_target(reward[:2], jnp.array([[0.0], [1.0]]), boot, 0.9, 1)
+    np.testing.assert_allclose(g1[:, 0], [1 + 0.9 * 10, 2])
+    with pytest.raises(ValueError, match="horizon \\+ n_step - 1"):
+        losses.n_step_td_target(reward, none, boot, 0.5, 1)
+
+
+def test_rollout_losses_and_actor_loss_hand_computed():
+    z_target = jnp.zeros((3, 4, 8))
+    offsets = jnp.array([1.0, 2.0, 3.0])[:, None, None]
+    # sum_t rho^t * mean((z - z')^2) / H with rho = 0.5: (1 + 0.5 * 4 + 0.25 * 9) / 3
+    np.testing.assert_allclose(losses.consistency_loss(z_target + offsets, z_target, 0.5),
+                               (1 + 2 + 2.25) / 3, rtol=1e-6)
+    log_prob = jnp.full((2, 5), -1.0)
+    q = jnp.stack([jnp.full(5, 4.0), jnp.full(5, 8.0)])
+    # (rho^0 (a (-1) - 4/2) + rho^1 (a (-1) - 8/2)) / 2 with a = 0.1, rho = 0.5
+    np.testing.assert_allclose(losses.actor_loss(log_prob, q, jnp.array(2.0), 0.1, 0.5),
+                               ((-0.1 - 2.0) + 0.5 * (-0.1 - 4.0)) / 2, rtol=1e-6)
+
+
+def test_q_scale_is_running_5_95_percentile_range():
+    q = jnp.arange(101.0)  # 5th / 95th percentiles 5 and 95: range 90
+    np.testing.assert_allclose(losses.update_q_scale(jnp.array(1.0), q, 0.01), 1 + 0.01 * 89,
+                               rtol=1e-6)
+    small = jnp.linspace(0.0, 0.5, 50)  # a range below 1 never amplifies Q
+    np.testing.assert_allclose(losses.update_q_scale(jnp.array(3.0), small, 0.5), 2.0)
+
+
+def test_policy_times_and_batch_shape_errors(state0, batch):
+    assert A.policy_times(3, 1) == (0, 1, 2, 3)
+    assert A.policy_times(3, 5) == (0, 1, 2, 3, 5, 6, 7)
+    assert A.policy_times(3, 2) == (0, 1, 2, 3, 4)
+    short = jax.tree.map(lambda x: x[:-1], batch)
+    with pytest.raises(ValueError, match="Batch.obs"):
+        run("seq", state0, short, jax.random.key(0))
+    with pytest.raises(ValueError, match="Batch.reward"):
+        run("seq", state0, batch.replace(reward=batch.reward[..., None]), jax.random.key(0))
+
+
+# ------------------------------------------------------------------------ the agent
+def test_make_agent_state(state0):
+    n = SPEC.num_agents
+    assert state0.q_scale.shape == (n,) and state0.q_scale.dtype == jnp.float32
+    np.testing.assert_array_equal(state0.q_scale, 1.0)
+    assert state0.skipped.shape == (n,) and state0.skipped.dtype == jnp.int32
+    assert state0.step.shape == () and int(state0.step) == 0
+    assert set(state0.params) == {"encoder", "dynamics", "reward", "critic", "actor"}
+    for x in jax.tree.leaves(state0.params) + jax.tree.leaves(state0.model_opt_state):
+        assert x.shape[0] == n
+    assert trees_equal(state0.target_critic, state0.params["critic"])
+    kernel = state0.params["dynamics"]["NormedLinear_0"]["Dense_0"]["kernel"]
+    assert not np.allclose(kernel[0], kernel[1])  # independent per-agent initialisation
+
+
+def test_update_traces_once_and_keeps_the_state_types(state0):
+    rng = np.random.default_rng(1)
+    before = A.update._cache_size()
+    state = state0
+    for i in range(3):
+        state, metrics = run("seq", state, simulate(rng, UCFG.batch_size), jax.random.key(i))
+    jax.block_until_ready(state)
+    assert A.update._cache_size() - before <= 1  # 0 if an earlier test compiled it
+    again = A.update._cache_size()
+    run("seq", state, simulate(rng, UCFG.batch_size), jax.random.key(9))
+    assert A.update._cache_size() == again
+    assert int(state.step) == 3
+    spec = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype, getattr(x, "weak_type", 0)), t)  # noqa: E731
+    assert jax.tree.structure(state) == jax.tree.structure(state0)
+    assert spec(state) == spec(state0)
+    for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss", "q_scale",
+                 "model_grad_norm", "actor_grad_norm", "skipped", "skipped_total"):
+        assert name in metrics and metrics[name].shape == ()
+        assert f"{name}/agent1" in metrics or name.startswith("skipped_total")
+    assert all(np.isfinite(v) for v in metrics.values())
+
+
+def test_first_step_uses_the_configured_learning_rates(state0, batch):
+    """Adam's first step moves every weight by ~lr (m/sqrt(v) = ±1): the encoder by
+    lr * enc_lr_scale, the rest and the actor (own Adam) by lr; the target critic moves by
+    tau of the critic's step."""
+    state, _ = run("seq", state0, batch, jax.random.key(0))
+    lr = UCFG.lr
+
+    def max_step(module):
+        return max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                   for a, b in zip(jax.tree.leaves(state.params[module]),
+                                   jax.tree.leaves(state0.params[module]), strict=True))
+
+    np.testing.assert_allclose(max_step("encoder"), lr * UCFG.enc_lr_scale, rtol=1e-2)
+    for module in ("dynamics", "reward", "critic", "actor"):
+        np.testing.assert_allclose(max_step(module), lr, rtol=1e-2, err_msg=module)
+    for tgt, new, old in zip(jax.tree.leaves(state.target_critic),
+                             jax.tree.leaves(state.params["critic"]),
+                             jax.tree.leaves(state0.params["critic"]), strict=True):
+        np.testing.assert_allclose(tgt, old + UCFG.tau * (new - old), atol=1e-7)
+
+
+def test_repeated_updates_on_a_fixed_batch_reduce_every_loss(state0, batch):
+    state, first = run("seq", state0, batch, jax.random.key(0))
+    history = []
+    for i in range(1, 150):
+        state, m = run("seq", state, batch, jax.random.key(i))
+        history.append(m)
+    last = jax.tree.map(lambda *x: float(np.mean(x)), *history[-10:])
+    for name in ("consistency_loss", "reward_loss", "value_loss"):
+        for i in range(2):
+            key = f"{name}/agent{i}"
+            assert last[key] < 0.7 * float(first[key]), (key, float(first[key]), last[key])
+    for i in range(2):  # the actor improves: its loss falls and its Q rises
+        assert last[f"actor_loss/agent{i}"] < float(first[f"actor_loss/agent{i}"])
+        assert last[f"actor_q/agent{i}"] > float(first[f"actor_q/agent{i}"])
+    assert last["skipped_total"] == 0
+
+
+# --------------------------------------------------------------- sequential update
+def test_an_agent_update_sees_only_its_predecessors(state0, batch):
+    """seq: agent 0's update ignores agent 1's data and parameters when it goes first, and
+    depends on them (through the message) when it goes second; dec: never."""
+    other = simulate(np.random.default_rng(5), UCFG.batch_size)
+    # Agent 1's observations and actions from another batch, agent 0's (and the reward) kept.
+    swapped = batch.replace(obs=batch.obs.at[:, :, 1].set(other.obs[:, :, 1]),
+                            action=batch.action.at[:, :, 1].set(other.action[:, :, 1]))
+    bumped = state0.replace(params=jax.tree.map(lambda x: x.at[1].multiply(1.1), state0.params))
+    for first, mode, same in [(0, "seq", True), (1, "seq", False), (1, "dec", True)]:
+        key = key_with_first_agent(first)
+        base, m = run(mode, state0, batch, key)
+        assert float(m["first_agent"]) == first
+        for variant in (run(mode, state0, swapped, key)[0], run(mode, bumped, batch, key)[0]):
+            assert trees_equal(agent_slice(base.params, 0), agent_slice(variant.params, 0)) \
+                == same, (first, mode)
+
+
+def test_non_finite_updates_are_skipped_and_counted(state0, batch):
+    bad = batch.replace(obs=batch.obs.at[1, 3, 1, 0].set(jnp.nan))  # agent 1's data only
+    # Agent 0 first: it updates normally; agent 1 is skipped and keeps everything.
+    state, m = run("seq", state0, bad, key_with_first_agent(0))
+    np.testing.assert_array_equal(state.skipped, [0, 1])
+    assert float(m["skipped"]) == 1 and float(m["skipped/agent1"]) == 1
+    assert trees_equal(agent_slice(state.params, 1), agent_slice(state0.params, 1))
+    assert trees_equal(agent_slice(state.model_opt_state, 1),
+                       agent_slice(state0.model_opt_state, 1))
+    assert trees_equal(agent_slice(state.target_critic, 1), agent_slice(state0.target_critic, 1))
+    assert not trees_equal(agent_slice(state.params, 0), agent_slice(state0.params, 0))
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state))
+    # Agent 1 first: its non-finite message reaches agent 0, which is skipped too.
+    state, m = run("seq", state, bad, key_with_first_agent(1))
+    np.testing.assert_array_equal(state.skipped, [1, 2])
+    assert float(m["skipped_total"]) == 3
+    # A clean batch trains on from finite parameters; the counters stay.
+    state, m = run("seq", state, batch, jax.random.key(3))
+    assert float(m["skipped"]) == 0 and float(m["skipped_total"]) == 3
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state))
+
+
+# ------------------------------------------------------------ Fig. 6 in miniature
+def test_seq_model_predicts_like_cen_and_far_better_than_dec(state0):
+    """Train seq / dec / cen models briefly on the synthetic system (random agent order per
+    batch, as in training) and compare open-loop 3-step prediction errors with order [0, 1]:
+    agent 1 can only know agent 0's action through the message."""
+    rng = np.random.default_rng(2)
+    data = simulate(rng, 4096)
+    test = simulate(np.random.default_rng(3), 1024)
+    errors = {}
+    for mode in ("seq", "dec", "cen"):
+        wm, state, pick = world_model(mode), state0, np.random.default_rng(4)
+        keys = jax.random.split(jax.random.key(5), 300)
+        for key in keys:
+            idx = pick.integers(0, 4096, UCFG.batch_size)
+            sub = jax.tree.map(lambda x, i=idx: x[:, i], data)
+            state, _ = A.update(wm, UCFG, state, sub, key)
+        err = jax.jit(A.prediction_errors, static_argnums=0)(wm, state.params, test,
+                                                              jnp.arange(2))
+        errors[mode] = {k: np.asarray(v) for k, v in err.items()}  # (H, n) each
+    reward = {m: float(e["reward"][:, 1].mean()) for m, e in errors.items()}
+    latent = {m: float(e["latent"][:, 1].mean()) for m, e in errors.items()}
+    report = f"reward MSE of agent 1: {reward}, latent MSE: {latent}"
+    assert reward["seq"] < 0.25 * reward["dec"], report
+    assert reward["seq"] - reward["cen"] < 0.15 * (reward["dec"] - reward["cen"]), report
+    assert latent["seq"] < 0.7 * latent["dec"], report
+    team = {m: float(e["reward"].mean()) for m, e in errors.items()}
+    assert team["seq"] < 0.3 * team["dec"], team
