@@ -75,6 +75,11 @@ class WorldModel:
                         dropout=self.cfg.dropout)
 
     @property
+    def _critic_pair(self) -> Ensemble:
+        """The critic restricted to 2 heads (same per-head structure as :attr:`_critic`)."""
+        return Ensemble(2, self._hidden(), self.cfg.num_bins, dropout=self.cfg.dropout)
+
+    @property
     def _actor(self) -> MLP:
         return MLP(self._hidden(), 2 * self.spec.action_size)
 
@@ -131,7 +136,11 @@ class WorldModel:
         first = jax.random.randint(k1, (), 0, self.cfg.num_q)
         second = (first + jax.random.randint(k2, (), 1, self.cfg.num_q)) % self.cfg.num_q
         heads = jnp.stack([first, second])
-        q = self.to_scalar(self.Q(critic, z, a, e)[heads])
+        # Evaluate only the two drawn heads (their parameters gathered), not all num_q: the TD
+        # target and the actor loss would otherwise spend num_q/2 times the critic FLOPs.
+        pair = jax.tree.map(lambda x: x[heads], critic)
+        logits = self._critic_pair.apply({"params": pair}, concat(z, a, e))
+        q = self.to_scalar(logits)
         return jnp.min(q, axis=0) if reduce == "min" else jnp.mean(q, axis=0)
 
     def pi(self, p: Params, z: jax.Array, e: jax.Array,

@@ -223,3 +223,33 @@ def test_perturbing_a_predecessor_acts_only_through_the_message(team, batch):
         b = losses(bumped_last, bumped_last, batch, order, i, key)
         for name in a:
             np.testing.assert_array_equal(a[name], b[name], err_msg=f"agent {i} {name}")
+
+
+def test_q_value_uses_two_distinct_random_heads():
+    """q_value evaluates only two heads; the values equal the all-heads Q at a uniformly drawn
+    pair of distinct heads (mean for 'avg', min for 'min')."""
+    wm = WorldModel(WorldModelConfig(latent_dim=16, mlp_dim=32, num_q=5, num_bins=21), SPEC)
+    critic = jax.jit(wm.init)(jax.random.key(0))["critic"]
+    rng = np.random.default_rng(0)  # heads start at zero (TD-MPC2): make them differ
+    critic = jax.tree.map(lambda x: jnp.asarray(x + 0.3 * rng.standard_normal(x.shape),
+                                                jnp.float32), critic)
+    z = jax.nn.softmax(jax.random.normal(jax.random.key(1), (6, 16)))
+    a = jnp.zeros((6, 2))
+    e = jnp.zeros((6, wm.msg_size))
+
+    @jax.jit
+    def evaluate(critic, keys):
+        draw = jax.vmap(lambda k: jnp.stack([wm.q_value(critic, z, a, e, k, "avg"),
+                                             wm.q_value(critic, z, a, e, k, "min")]))
+        return wm.to_scalar(wm.Q(critic, z, a, e)), draw(keys)  # (5, 6), (K, 2, 6)
+
+    every, values = map(np.asarray, evaluate(critic, jax.random.split(jax.random.key(2), 100)))
+    seen = set()
+    for avg, low in values:
+        pairs = [(i, j) for i in range(5) for j in range(i + 1, 5)
+                 if np.allclose(avg, (every[i] + every[j]) / 2, atol=1e-5)]
+        assert len(pairs) == 1
+        i, j = pairs[0]
+        np.testing.assert_allclose(low, np.minimum(every[i], every[j]), atol=1e-5)
+        seen.add(pairs[0])
+    assert len(seen) == 10  # every pair of distinct heads gets drawn
