@@ -3,8 +3,9 @@
 One update step (:func:`update`, jitted, the world model and update config static):
 
 1. draw the agent order (a random permutation per batch, ``UpdateConfig.random_order``);
-2. ``lax.scan`` over the order; the carry holds the :class:`AgentState` and the message
-   buffers (:class:`TeamMessages`). Agent ``k`` (the k-th in the order)
+2. ``lax.scan`` over the order; the carry holds the per-agent state (parameters raveled to one
+   ``(n, P)`` matrix, see :class:`Layout`) and the message buffers (:class:`TeamMessages`).
+   Agent ``k`` (the k-th in the order)
    - reads its messages: the slots its predecessors have written (``seq``), every other slot
      (``cen``) or none (``dec``), each slot dropped with ``comm_drop_prob``;
    - computes its TD targets with its current parameters, takes one optimizer step on the
@@ -98,8 +99,8 @@ class Layout:
     (actor, critic, dynamics, encoder, reward) is one contiguous segment. Inside the update the
     team's parameters live as one ``(n, P)`` matrix: reading/writing an agent is one dynamic
     slice/update, and the optimizers, the NaN guard and the Polyak average act on a few
-    vectors instead of dozens of small arrays -- several-fold fewer XLA kernels (CPU compile
-    time; launch overhead on GPU).
+    vectors instead of dozens of small arrays: fewer XLA kernels (CPU compile time, GPU
+    launches).
     """
 
     treedef: Any
@@ -308,7 +309,7 @@ def visible_slots(wm: WorldModel, order: jax.Array, agent: jax.Array) -> jax.Arr
     return (rank < rank[agent]).astype(jnp.float32)
 
 
-def receive(wm: WorldModel, msgs: TeamMessages, visible: jax.Array, key: jax.Array,
+def receive(msgs: TeamMessages, visible: jax.Array, key: jax.Array,
             drop_prob: float) -> tuple[Message, Message]:
     """An agent's view of the buffers: only the ``visible`` (n,) slots (see
     :func:`visible_slots`), each kept with probability ``1 - drop_prob`` per time step and
@@ -431,7 +432,7 @@ def build_messages(wm: WorldModel, ucfg: UpdateConfig, params: Params, batch: Ba
         p = agent_params(params, agent)
         obs = _take_agent(batch.obs, agent)
         actions = _take_agent(batch.action, agent)[: ucfg.horizon]
-        e_roll, e_pi = receive(wm, msgs, visible_slots(wm, order, agent), k_recv,
+        e_roll, e_pi = receive(msgs, visible_slots(wm, order, agent), k_recv,
                                ucfg.comm_drop_prob)
         z_pi = wm.encode(p, obs[times])
         return _broadcast(wm, p, obs[0], actions, z_pi, message.as_input(e_roll),
@@ -500,7 +501,7 @@ def _agent_inputs(wm: WorldModel, ucfg: UpdateConfig, batch: Batch, msgs: TeamMe
     """Agent ``agent``'s slice of the batch and its (flattened, detached) messages."""
     times = np.asarray(policy_times(ucfg.horizon, ucfg.n_step))
     obs = _take_agent(batch.obs, agent)  # (T+1, B, O)
-    e_roll, e_pi = receive(wm, msgs, visible_slots(wm, order, agent), key, ucfg.comm_drop_prob)
+    e_roll, e_pi = receive(msgs, visible_slots(wm, order, agent), key, ucfg.comm_drop_prob)
     return {"obs0": obs[0], "obs_pi": obs[times],
             "actions": _take_agent(batch.action, agent)[: ucfg.horizon],
             "e_roll": message.as_input(e_roll), "e_pi": message.as_input(e_pi)}

@@ -155,7 +155,7 @@ def test_receive_drops_slots_and_zeroes_their_content():
                            jnp.ones((50, 40, n)))
     msgs = A.TeamMessages(full, full)
     visible = jnp.array([1.0, 0.0, 1.0])
-    roll, _ = jax.jit(lambda m, k: A.receive(None, m, visible, k, 0.3))(msgs, jax.random.key(0))
+    roll, _ = jax.jit(lambda m, k: A.receive(m, visible, k, 0.3))(msgs, jax.random.key(0))
     np.testing.assert_array_equal(roll.mask[..., 1], 0.0)
     kept = float(roll.mask[..., [0, 2]].mean())
     assert abs(kept - 0.7) < 0.03
