@@ -221,13 +221,15 @@ class TrainConfig:
     """Checkpoint every this many env steps (and at the end)."""
     log_dir: str = "runs"
     """Root of runs/<task>/<timestamp>/."""
+    devices: int = 0
+    """Local devices to train on, data-parallel over envs and batch (0 = all)."""
     time_limit_s: float | None = None
     """Stop (after a checkpoint) once the job has run this long; continue with --resume."""
 
     def __post_init__(self) -> None:
         _positive(self, "num_envs", "steps_per_iter", "total_env_steps", "buffer_size",
                   "eval_every", "eval_episodes", "checkpoint_every")
-        _non_negative(self, "seed_steps", "utd_ratio", "pretrain_updates")
+        _non_negative(self, "seed_steps", "utd_ratio", "pretrain_updates", "devices")
 
 
 @dataclass(frozen=True)

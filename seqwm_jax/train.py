@@ -1,0 +1,381 @@
+"""End-to-end jitted SeqWM training (SPEC §4).
+
+One jitted :meth:`Trainer.iteration` does a whole iteration on the device: it steps ``num_envs``
+vmapped environments with the sequential planner for ``steps_per_iter`` steps (``lax.scan``),
+inserts the transitions into the device replay buffer, and runs a ``lax.scan`` of sequential
+world-model updates. A traced ``phase`` selects seeding (random actions, no updates),
+pretraining (updates only) or training, so all three share one compilation. The host loop in
+:func:`train` only evaluates, logs and checkpoints.
+
+Usage: ``python -m seqwm_jax.train --task gate --preset smoke`` (``--help`` lists every option).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+import envs_mjx
+from seqwm_jax import checkpoint, replay, sharding
+from seqwm_jax.agent import AgentState, make_agent, update
+from seqwm_jax.config import Config, discount_from_episode_length, env_overrides, preset
+from seqwm_jax.planner import PlannerState, init_planner_state, plan, reset_planner_state
+from seqwm_jax.world_model import EnvSpec, WorldModel
+
+SEED, PRETRAIN, TRAIN = 0, 1, 2
+EnvFactory = Callable[[bool], Any]  # auto_reset -> env on the envs_mjx interface
+
+
+def _make_task_env(cfg: Config) -> EnvFactory:
+    return lambda auto_reset: envs_mjx.make(cfg.task, auto_reset=auto_reset,
+                                            **env_overrides(cfg))
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Running per-env episode accumulators and totals over finished training episodes."""
+
+    ret: jax.Array  # (E,) return of the running episode
+    finished: jax.Array  # () episodes finished since the last log
+    return_sum: jax.Array  # () sum of their returns
+    success_sum: jax.Array  # () sum of their success flags
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that changes during training; a checkpoint is exactly this pytree."""
+
+    agent: AgentState
+    planner: PlannerState  # batched over envs (E, ...)
+    env: Any  # envs_mjx EnvState batched over envs
+    buffer: replay.ReplayBuffer
+    stats: EpisodeStats
+    key: jax.Array  # raw uint32 key data, so checkpoints hold plain arrays
+    env_steps: jax.Array  # () team transitions collected, summed over envs
+    iteration: jax.Array  # ()
+
+
+class Trainer:
+    """Builds the jitted pieces for one config; holds only static objects."""
+
+    def __init__(self, cfg: Config, make_env: EnvFactory | None = None):
+        self.cfg = cfg
+        make_env = make_env or _make_task_env(cfg)
+        self.env = make_env(True)
+        self.eval_env = make_env(False)
+        self.spec = EnvSpec.from_env(self.env)
+        tc = cfg.train
+        self.num_updates = max(1, round(tc.utd_ratio * tc.num_envs * tc.steps_per_iter))
+        self.pretrain_iters = math.ceil(tc.pretrain_updates / self.num_updates)
+        self.discount = (cfg.update.discount if cfg.update.discount is not None
+                         else discount_from_episode_length(self.spec.episode_length))
+        self.window = cfg.update.horizon + cfg.update.n_step - 1
+        self.rows = replay.buffer_rows(tc.buffer_size, tc.num_envs, tc.steps_per_iter)
+        self.wm = WorldModel(cfg.model, self.spec)
+        self.mesh = sharding.make_mesh(tc.devices)
+        sharding.check_divisible("TrainConfig.num_envs", tc.num_envs, self.mesh)
+        sharding.check_divisible("UpdateConfig.batch_size", cfg.update.batch_size, self.mesh)
+        self.state_sharding = self._state_sharding()
+        rep = sharding.replicated(self.mesh)
+        self.iteration = jax.jit(self._iteration, donate_argnums=0,
+                                 in_shardings=(self.state_sharding, rep),
+                                 out_shardings=(self.state_sharding, rep))
+        self.evaluate = jax.jit(self._evaluate)
+        self.traces = 0  # incremented at trace time: the retrace test reads it
+
+    # ------------------------------------------------------------------ state
+    def _state_sharding(self) -> TrainState:
+        """Env-axis pieces split over the mesh, learner pieces replicated (seqwm_jax.sharding)."""
+        shape = jax.eval_shape(self._init, jax.random.key(0))
+        mesh, tree = self.mesh, sharding.tree_shardings
+        return TrainState(
+            agent=tree(shape.agent, mesh, None), planner=tree(shape.planner, mesh, 0),
+            env=tree(shape.env, mesh, 0),
+            buffer=replay.ReplayBuffer(tree(shape.buffer.data, mesh, 1),
+                                       sharding.replicated(mesh), sharding.replicated(mesh)),
+            stats=tree(shape.stats, mesh, 0), key=sharding.replicated(mesh),
+            env_steps=sharding.replicated(mesh), iteration=sharding.replicated(mesh))
+
+    def init(self, key: jax.Array) -> TrainState:
+        """Fresh agent, planner states, envs and an empty buffer, placed on the mesh."""
+        return jax.device_put(self._init(key), self.state_sharding)
+
+    def _init(self, key: jax.Array) -> TrainState:
+        tc, spec = self.cfg.train, self.spec
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        _, agent = make_agent(self.cfg, spec, k_agent)
+        one = init_planner_state(self.wm, self.cfg.planner)
+        planner = jax.tree.map(lambda x: jnp.broadcast_to(x, (tc.num_envs, *x.shape)), one)
+        # Envs keep raw uint32 keys in their state, so checkpoints hold plain arrays.
+        env_keys = jax.random.key_data(jax.random.split(k_env, tc.num_envs))
+        env = jax.vmap(self.env.reset)(env_keys)
+        buffer = replay.init(self.rows, tc.num_envs, spec.num_agents, spec.obs_size,
+                             spec.action_size)
+        zero = jnp.zeros((), jnp.float32)
+        stats = EpisodeStats(jnp.zeros(tc.num_envs), zero, zero, zero)
+        ts = TrainState(agent, planner, env, buffer, stats, jax.random.key_data(k_run),
+                        jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+        # The iteration donates its input: no two leaves may alias one device buffer.
+        return jax.tree.map(lambda x: jnp.array(x, copy=True), ts)
+
+    def phase(self, ts_env_steps: int, ts_iteration: int) -> int:
+        """Which phase the next iteration runs (host-side, from the counters)."""
+        seed_iters = math.ceil(self.cfg.train.seed_steps /
+                               (self.cfg.train.num_envs * self.cfg.train.steps_per_iter))
+        if ts_iteration < seed_iters:
+            return SEED
+        if ts_iteration < seed_iters + self.pretrain_iters:
+            return PRETRAIN
+        return TRAIN
+
+    # ------------------------------------------------------------- collection
+    def _act(self, params: Any, planner: PlannerState, obs: jax.Array, key: jax.Array,
+             explore_randomly: jax.Array) -> tuple[jax.Array, PlannerState]:
+        """Planner actions for every env (E, n, A), or uniform random ones while seeding."""
+        keys = jax.random.split(key, obs.shape[0] + 1)
+
+        def planned(_):
+            acts, new_state, _info = jax.vmap(
+                lambda s, o, k: plan(self.wm, self.cfg.planner, params, s, o, k,
+                                     discount=self.discount, train=True))(planner, obs, keys[1:])
+            return acts, new_state
+
+        def random(_):
+            shape = (obs.shape[0], self.spec.num_agents, self.spec.action_size)
+            return jax.random.uniform(keys[0], shape, minval=-1.0, maxval=1.0), planner
+
+        return jax.lax.cond(explore_randomly, random, planned, None)
+
+    def _collect(self, ts: TrainState, key: jax.Array,
+                 explore_randomly: jax.Array) -> tuple[TrainState, replay.Transitions]:
+        """``steps_per_iter`` vmapped env steps (``lax.scan``), returning the transitions."""
+        def step(carry, k):
+            env, planner, stats = carry
+            actions, planner = self._act(ts.agent.params, planner, env.obs, k, explore_randomly)
+            nxt = jax.vmap(self.env.step)(env, actions)
+            end = jnp.maximum(nxt.done, nxt.truncated)
+            # A new episode starts from a fresh planner (no stale warm start or caches).
+            planner = reset_planner_state(planner, end > 0)
+            ret = stats.ret + nxt.reward
+            stats = EpisodeStats(
+                ret=jnp.where(end > 0, 0.0, ret),
+                finished=stats.finished + end.sum(),
+                return_sum=stats.return_sum + jnp.sum(ret * end),
+                success_sum=stats.success_sum + jnp.sum(nxt.info["success"] * end),
+            )
+            tr = replay.Transitions(obs=env.obs, action=actions, reward=nxt.reward,
+                                    terminated=nxt.done, end=end,
+                                    next_obs=nxt.info["final_obs"])
+            return (nxt, planner, stats), tr
+
+        keys = jax.random.split(key, self.cfg.train.steps_per_iter)
+        (env, planner, stats), chunk = jax.lax.scan(step, (ts.env, ts.planner, ts.stats), keys)
+        added = self.cfg.train.num_envs * self.cfg.train.steps_per_iter
+        return ts.replace(env=env, planner=planner, stats=stats,
+                          env_steps=ts.env_steps + added), chunk
+
+    # ---------------------------------------------------------------- updates
+    def _updates(self, agent: AgentState, buffer: replay.ReplayBuffer,
+                 key: jax.Array) -> tuple[AgentState, dict[str, jax.Array]]:
+        """``num_updates`` sequential updates on fresh batches (``lax.scan``); mean metrics."""
+        def one(agent, k):
+            k_sample, k_update = jax.random.split(k)
+            batch = replay.sample(buffer, k_sample, self.cfg.update.batch_size, self.window)
+            # Split the batch over devices: XLA then averages the gradients across them.
+            batch = jax.lax.with_sharding_constraint(
+                batch, sharding.tree_shardings(batch, self.mesh, 1))
+            return update(self.wm, self.cfg.update, agent, batch, k_update)
+
+        agent, metrics = jax.lax.scan(one, agent, jax.random.split(key, self.num_updates))
+        return agent, jax.tree.map(jnp.mean, metrics)
+
+    def _iteration(self, ts: TrainState, phase: jax.Array) -> tuple[TrainState, dict]:
+        """One jitted iteration: collect (unless pretraining), insert, update (unless seeding)."""
+        self.traces += 1
+        key, k_collect, k_update = jax.random.split(jax.random.wrap_key_data(ts.key), 3)
+
+        def collect(ts):
+            ts, chunk = self._collect(ts, k_collect, phase == SEED)
+            return ts.replace(buffer=replay.insert(ts.buffer, chunk))
+
+        ts = jax.lax.cond(phase == PRETRAIN, lambda t: t, collect, ts)
+        _, template = jax.eval_shape(self._updates, ts.agent, ts.buffer, k_update)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+        agent, metrics = jax.lax.cond(
+            phase == SEED, lambda a: (a, zeros),
+            lambda a: self._updates(a, ts.buffer, k_update), ts.agent)
+        stats = ts.stats
+        metrics = dict(metrics, episodes=stats.finished,
+                       episode_return=stats.return_sum / jnp.maximum(stats.finished, 1.0),
+                       episode_success=stats.success_sum / jnp.maximum(stats.finished, 1.0))
+        zero = jnp.zeros((), jnp.float32)
+        ts = ts.replace(agent=agent, key=jax.random.key_data(key), iteration=ts.iteration + 1,
+                        stats=EpisodeStats(stats.ret, zero, zero, zero))
+        return ts, metrics
+
+    # ------------------------------------------------------------- evaluation
+    def _evaluate(self, params: Any, key: jax.Array) -> dict[str, jax.Array]:
+        """Planner-mean-action episodes in fixed agent order: success rate, return, length."""
+        n_eval, env = self.cfg.train.eval_episodes, self.eval_env
+        k_reset, k_plan = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.key_data(jax.random.split(k_reset, n_eval)))
+        planner = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_eval, *x.shape)),
+                               init_planner_state(self.wm, self.cfg.planner))
+
+        def step(carry, k):
+            state, planner, alive, ret, length, success = carry
+            acts, planner, _ = jax.vmap(
+                lambda s, o, kk: plan(self.wm, self.cfg.planner, params, s, o, kk,
+                                      discount=self.discount, train=False)
+            )(planner, state.obs, jax.random.split(k, n_eval))
+            state = jax.vmap(env.step)(state, acts)
+            ret = ret + alive * state.reward
+            length = length + alive
+            success = jnp.maximum(success, alive * state.info["success"])
+            alive = alive * (1.0 - jnp.maximum(state.done, state.truncated))
+            return (state, planner, alive, ret, length, success), None
+
+        ones, zeros = jnp.ones(n_eval), jnp.zeros(n_eval)
+        carry = (state, planner, ones, zeros, zeros, zeros)
+        keys = jax.random.split(k_plan, self.spec.episode_length)
+        (_, _, _, ret, length, success), _ = jax.lax.scan(step, carry, keys)
+        return {"eval/success": success.mean(), "eval/return": ret.mean(),
+                "eval/length": length.mean()}
+
+
+# ---------------------------------------------------------------------- host side
+def _run_dir(cfg: Config) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = os.path.join(cfg.train.log_dir, cfg.task, stamp)
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def config_to_json(cfg: Config) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_json(blob: dict[str, Any]) -> Config:
+    """Rebuilds a :class:`Config` saved by :func:`config_to_json` (validating it again)."""
+    from seqwm_jax import config as C
+
+    sub = {"model": C.WorldModelConfig, "update": C.UpdateConfig,
+           "planner": C.PlannerConfig, "train": C.TrainConfig}
+    kwargs = {k: (sub[k](**v) if k in sub else v) for k, v in blob.items()}
+    kwargs["env_options"] = tuple(kwargs.get("env_options", ()))
+    return Config(**kwargs)
+
+
+def _traced_part(cfg: Config) -> Config:
+    """``cfg`` without the host-only schedule fields (they never reach a jitted function)."""
+    return cfg.with_(**{"train.total_env_steps": 1, "train.eval_every": 1,
+                        "train.checkpoint_every": 1, "train.log_dir": "",
+                        "train.time_limit_s": None})
+
+
+def load_config(run_dir: str) -> Config:
+    """The :class:`Config` saved in ``run_dir/config.json``."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise checkpoint.CheckpointError(f"{path} not found: not a run directory")
+    with open(path) as f:
+        return config_from_json(json.load(f))
+
+
+def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
+          stop_after_iterations: int | None = None,
+          make_env: EnvFactory | None = None,
+          trainer: Trainer | None = None) -> dict[str, Any]:
+    """Runs (or resumes) a whole training job; returns the final evaluation and the run dir.
+
+    ``stop_after_iterations`` ends the job early after a checkpoint (tests use it to simulate
+    a killed run); ``make_env(auto_reset)`` replaces ``envs_mjx.make(cfg.task)``; a prebuilt
+    ``trainer`` for the same config reuses its compiled functions.
+    """
+    from seqwm_jax.logger import Logger
+
+    if resume is not None:
+        saved = load_config(resume)
+        if _traced_part(saved) != _traced_part(cfg):
+            raise ValueError(f"--resume {resume}: only the schedule options (total_env_steps, "
+                             "eval_every, checkpoint_every, log_dir, time_limit_s) may differ "
+                             "from the run's config.json")
+    if trainer is None:
+        trainer = Trainer(cfg, make_env)
+    elif _traced_part(trainer.cfg) != _traced_part(cfg):
+        raise ValueError("train: the given trainer was built for a different config")
+    ts = trainer.init(jax.random.key(cfg.seed))
+    run_dir = resume or _run_dir(cfg)
+    if resume is not None:
+        restored, _meta = checkpoint.restore(run_dir, ts)
+        ts = restored
+    else:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump(config_to_json(cfg), f, indent=2)
+    logger = Logger(run_dir, cfg.train.total_env_steps, progress=progress)
+    tc = cfg.train
+    env_steps, it = int(ts.env_steps), int(ts.iteration)
+    next_eval = (env_steps // tc.eval_every + 1) * tc.eval_every
+    next_ckpt = (env_steps // tc.checkpoint_every + 1) * tc.checkpoint_every
+    eval_metrics: dict[str, float] = {}
+    start, start_steps = time.time(), env_steps
+    while env_steps < tc.total_env_steps:
+        phase = trainer.phase(env_steps, it)
+        ts, metrics = trainer.iteration(ts, jnp.int32(phase))
+        env_steps, it = int(ts.env_steps), int(ts.iteration)
+        scalars = {k: float(v) for k, v in metrics.items()}
+        scalars["steps_per_s"] = (env_steps - start_steps) / max(time.time() - start, 1e-9)
+        scalars["phase"] = phase
+        done = env_steps >= tc.total_env_steps
+        if env_steps >= next_eval or done:
+            k_eval = jax.random.fold_in(jax.random.key(cfg.seed + 1), it)
+            eval_metrics = {k: float(v) for k, v in
+                            trainer.evaluate(ts.agent.params, k_eval).items()}
+            scalars.update(eval_metrics)
+            next_eval += tc.eval_every
+        logger.log(env_steps, scalars)
+        stop = stop_after_iterations is not None and it >= stop_after_iterations
+        stop |= tc.time_limit_s is not None and time.time() - start > tc.time_limit_s
+        if env_steps >= next_ckpt or done or stop:
+            checkpoint.save(run_dir, env_steps, ts, {"env_steps": env_steps, "iteration": it})
+            next_ckpt += tc.checkpoint_every
+        if stop:
+            break
+    logger.close()
+    return {"run_dir": run_dir, "env_steps": env_steps, "iterations": it, **eval_metrics,
+            "state": ts}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """CLI: ``--preset NAME`` and ``--resume RUN_DIR`` first, then every Config field."""
+    import argparse
+
+    import tyro
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="default")
+    pre.add_argument("--resume", default=None)
+    known, rest = pre.parse_known_args(argv)
+    base = load_config(known.resume) if known.resume else preset(known.preset)
+    cfg = tyro.cli(Config, default=base, args=rest,
+                   description=f"SeqWM training (preset {known.preset!r}; also: --preset "
+                               "{default,smoke}; --resume RUN_DIR continues a run, where only "
+                               "schedule options such as --train.total-env-steps may change)")
+    result = train(cfg, resume=known.resume)
+    result.pop("state")
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,114 @@
+"""The jitted trainer end to end on a tiny pure-JAX cooperative task (tests/toy_env.py).
+
+One Trainer is shared by the tests of this module so that its three functions compile once.
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy_env import Rendezvous
+
+from seqwm_jax import checkpoint
+from seqwm_jax.config import preset
+from seqwm_jax.train import SEED, Trainer, train
+
+TOTAL = 2_400
+
+
+@pytest.fixture(scope="module")
+def cfg(tmp_path_factory):
+    log_dir = str(tmp_path_factory.mktemp("runs"))
+    return preset("smoke", task="rendezvous").with_(**{
+        "train.log_dir": log_dir, "train.total_env_steps": TOTAL, "train.eval_every": TOTAL,
+        "train.checkpoint_every": TOTAL, "train.seed_steps": 800,
+    })
+
+
+@pytest.fixture(scope="module")
+def trainer(cfg):
+    return Trainer(cfg, lambda auto_reset: Rendezvous(auto_reset=auto_reset))
+
+
+@pytest.fixture(scope="module")
+def full_run(cfg, trainer):
+    return train(cfg, trainer=trainer, progress=False)
+
+
+def _random_policy_return(env: Rendezvous, episodes: int = 64) -> float:
+    def episode(key):
+        k_reset, k_act = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def step(state, k):
+            a = jax.random.uniform(k, (env.num_agents, env.action_size), minval=-1, maxval=1)
+            state = env.step(state, a)
+            return state, state.reward
+
+        _, rewards = jax.lax.scan(step, state, jax.random.split(k_act, env.episode_length))
+        return rewards.sum()
+
+    keys = jax.random.split(jax.random.key(123), episodes)
+    return float(jnp.mean(jax.vmap(episode)(keys)))
+
+
+def test_smoke_preset_learns_the_cooperative_task(full_run, trainer):
+    random_return = _random_policy_return(trainer.eval_env)
+    assert full_run["eval/success"] >= 0.75, full_run
+    assert full_run["eval/return"] > random_return + 30.0, (full_run, random_return)
+    run_dir = full_run["run_dir"]
+    for name in ("config.json", "metrics.csv", "eval.csv", "learning_curve.png"):
+        assert os.path.exists(os.path.join(run_dir, name)), name
+    assert checkpoint.latest_step(run_dir) == TOTAL
+
+
+def test_iteration_traces_once_across_phases(full_run, trainer):
+    # Seeding, pretraining and training iterations all ran; the iteration compiled once.
+    assert full_run["iterations"] > trainer.pretrain_iters + 2
+    assert trainer.traces == 1
+
+
+def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
+    short = cfg.with_(**{"train.total_env_steps": 1_200, "train.eval_every": 1_200,
+                         "train.checkpoint_every": 1_200})
+    stopped = train(short, trainer=trainer, progress=False, stop_after_iterations=12)
+    run_dir = stopped["run_dir"]
+    restored, meta = checkpoint.restore(run_dir, stopped["state"])
+    assert meta["iteration"] == 12
+    same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), restored, stopped["state"])
+    assert all(jax.tree.leaves(same)), "the checkpoint does not hold the full state"
+    resumed = train(short, resume=run_dir, trainer=trainer, progress=False)
+    uninterrupted = train(short, trainer=trainer, progress=False)
+    a, b = resumed["state"], uninterrupted["state"]
+    assert int(a.env_steps) == int(b.env_steps) == 1_200
+    for part in ("agent", "buffer"):
+        diff = jax.tree.map(lambda x, y: float(jnp.max(jnp.abs(x - y))), getattr(a, part),
+                            getattr(b, part))
+        assert max(jax.tree.leaves(diff)) < 1e-5, part
+    assert resumed["eval/return"] == uninterrupted["eval/return"]
+
+
+def test_truncated_episodes_store_the_true_final_observation(cfg, trainer):
+    ts = trainer.init(jax.random.key(3))
+    for _ in range(4):  # 4 x 80 team steps: every env crosses a 25-step time-out
+        ts, _ = trainer.iteration(ts, jnp.int32(SEED))
+    d = jax.tree.map(np.asarray, ts.buffer.data)
+    filled = int(ts.buffer.filled)
+    end = d.end[:filled] > 0
+    assert end.sum() > 0 and d.terminated.sum() == 0
+    # Toy dynamics: the goal offset after a step is the old one minus speed * action.
+    expected = d.obs[:filled, ..., :2] - 0.15 * np.clip(d.action[:filled], -1, 1)
+    np.testing.assert_allclose(d.next_obs[:filled, ..., :2], expected, atol=1e-5)
+    # ... whereas the next row's obs after an end is a reset observation.
+    nxt = d.obs[1:filled][end[:-1]]
+    assert not np.allclose(nxt, d.next_obs[:filled - 1][end[:-1]])
+
+
+def test_mismatched_checkpoint_names_the_file(cfg, trainer, full_run, tmp_path):
+    bigger = preset("smoke", task="rendezvous").with_(**{"model.latent_dim": 64})
+    other = Trainer(bigger, lambda auto_reset: Rendezvous(auto_reset=auto_reset))
+    template = other.init(jax.random.key(0))
+    with pytest.raises(checkpoint.CheckpointError, match="checkpoints"):
+        checkpoint.restore(full_run["run_dir"], template)
