@@ -46,7 +46,8 @@ def test_hand_tasks_registered_with_documented_sizes():
 
 def test_hand_model_is_the_openai_hand_made_mjx_friendly():
     m = mujoco.MjModel.from_xml_string(assets.hand_xml())
-    hinges = [m.joint(i).name for i in range(m.njnt) if m.jnt_type[i] == mujoco.mjtJoint.mjJNT_HINGE]
+    hinge = mujoco.mjtJoint.mjJNT_HINGE
+    hinges = [m.joint(i).name for i in range(m.njnt) if m.jnt_type[i] == hinge]
     assert hinges == list(assets.JOINTS)  # 24 joints, original order
     assert [m.actuator(i).name for i in range(m.nu)] == list(assets.ACTUATORS)  # 20 servos
     assert m.ntendon == 4  # the distal couplings
@@ -60,10 +61,12 @@ def test_hand_model_is_the_openai_hand_made_mjx_friendly():
     # No mesh or cylinder collider anywhere in a scene; two hands never collide with each other.
     for g in range(mm.ngeom):
         if mm.geom_contype[g] or mm.geom_conaffinity[g]:
-            assert mm.geom_type[g] not in (mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_CYLINDER)
+            assert mm.geom_type[g] not in (mujoco.mjtGeom.mjGEOM_MESH,
+                                           mujoco.mjtGeom.mjGEOM_CYLINDER)
     h0 = mm.geom("h0_C_palm0").id
     h1 = mm.geom("h1_C_palm0").id
-    mask = (mm.geom_contype[h0] & mm.geom_conaffinity[h1]) | (mm.geom_contype[h1] & mm.geom_conaffinity[h0])
+    mask = (mm.geom_contype[h0] & mm.geom_conaffinity[h1]) | (
+        mm.geom_contype[h1] & mm.geom_conaffinity[h0])
     assert mask == 0
     assert env.contact_budget <= 40
 
@@ -130,7 +133,7 @@ def test_finger_targets_close_and_open_the_finger_joints(over):
             s = step(s, action)
             assert bool(jnp.all(jnp.isfinite(s.obs)))
         q = joints(s, finger_joints)
-        assert check(q).all(), (target, dict(zip(finger_joints, q.round(2).tolist())))
+        assert check(q).all(), (target, finger_joints, q.round(2))
         thumb = joints(s, ["THJ3"])  # commanded to its range middle (0.61 rad)
         assert np.all(np.abs(thumb - 0.611) < 0.2), thumb
 
@@ -168,3 +171,14 @@ def test_pen_success_when_the_handles_are_30cm_apart(fast_jit):
 def test_scissors_success_when_opened_past_minus_0_3(fast_jit):
     assert _success_after_setting("hands_scissors", "scissors", [-0.59, -0.4, -0.25, 0.2],
                                   fast_jit) == [0.0, 0.0, 1.0, 1.0]
+
+
+@pytest.mark.slow
+def test_ego_centric_hand_state_is_the_same_for_both_spawns(fast_jit):
+    # Over's hands face each other in identical poses: in each agent's own frame their hand
+    # states coincide, while the shared egg block (egg on hand 0) differs between agents.
+    env = envs_mjx.make("hands_over", auto_reset=False, randomize=False, ego_centric=True)
+    obs = np.asarray(fast_jit(env.reset)(jax.random.PRNGKey(0)).obs)
+    hand = 24 * 3 + 5 * 13
+    np.testing.assert_allclose(obs[0, :hand], obs[1, :hand], atol=1e-4)
+    assert not np.allclose(obs[0, hand + 20 : hand + 23], obs[1, hand + 20 : hand + 23], atol=1e-2)

@@ -20,7 +20,6 @@ or (floating bases) a palm more than ``max_base_drift`` from its spawn position.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import jax
 import jax.numpy as jnp
