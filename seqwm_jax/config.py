@@ -29,7 +29,8 @@ def _positive(obj: Any, *names: str) -> None:
 def _non_negative(obj: Any, *names: str) -> None:
     for name in names:
         if getattr(obj, name) < 0:
-            raise ValueError(f"{type(obj).__name__}.{name} must be >= 0, got {getattr(obj, name)!r}")
+            raise ValueError(
+                f"{type(obj).__name__}.{name} must be >= 0, got {getattr(obj, name)!r}")
 
 
 def _in_unit_interval(obj: Any, *names: str, closed_right: bool = True) -> None:

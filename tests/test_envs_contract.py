@@ -1,7 +1,8 @@
 """The envs_mjx interface contract (SPEC 3.1), for every registered task.
 
-Parametrised over ``envs_mjx.TASKS`` so tasks added to the registry are covered automatically.
-Each task is compiled at two shapes only (one env, a vmap over 4) and shared by all tests here.
+Parametrised over ``envs_mjx.TASKS`` so tasks added to the registry are covered automatically
+(the compiled checks over :data:`JITTED`). Each task is compiled at one shape (a vmap over 4),
+shared by all tests here.
 """
 
 from __future__ import annotations
@@ -18,6 +19,12 @@ from envs_mjx.registry import env_class
 
 EPISODE = 6  # short episodes so the auto-reset is exercised within a few steps
 BATCH = 4
+# Compiling a dual-hand step takes 50-140 s on 2 CPU cores, so the jitted checks run on every
+# quadruped task and one representative hand task (26-dim, floating bases, table, jointed
+# object); the other hand tasks get every check that only traces (structure, shapes, errors),
+# and tests/test_envs_hands.py compiles and steps the rest.
+JITTED = tuple(t for t in envs_mjx.TASKS if not t.startswith("hands_")) + tuple(
+    t for t in envs_mjx.TASKS if t == "hands_bottle_cap")
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +82,7 @@ def test_single_env_structure(task, compiled):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", envs_mjx.TASKS)
+@pytest.mark.parametrize("task", JITTED)
 def test_jit_vmap_step_values(task, compiled):
     env, vreset, vstep = compiled(task)
     n, o = env.num_agents, env.obs_size
@@ -97,7 +104,7 @@ def test_jit_vmap_step_values(task, compiled):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", envs_mjx.TASKS)
+@pytest.mark.parametrize("task", JITTED)
 def test_same_key_same_rollout(task, compiled):
     env, vreset, vstep = compiled(task)
 
@@ -117,7 +124,7 @@ def test_same_key_same_rollout(task, compiled):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", envs_mjx.TASKS)
+@pytest.mark.parametrize("task", JITTED)
 def test_auto_reset_keeps_final_obs(task, compiled):
     env, vreset, vstep = compiled(task)
     s = vreset(_keys(0))
@@ -146,7 +153,7 @@ def test_auto_reset_keeps_final_obs(task, compiled):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", envs_mjx.TASKS)
+@pytest.mark.parametrize("task", JITTED)
 def test_actions_clipped_and_nonfinite_counted(task, compiled):
     env, vreset, vstep = compiled(task)
     s = vreset(jnp.broadcast_to(jax.random.PRNGKey(5), (BATCH, 2)))  # 4 identical envs

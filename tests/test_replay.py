@@ -72,7 +72,8 @@ def test_sampled_windows_are_consecutive_and_end_in_the_true_final_obs():
     assert np.all((t[3] == t[2] + 1) | ends_here)
     # An episode end only at the last transition: those windows close with the final obs.
     last_t = t[2]
-    np.testing.assert_array_equal(ends_here, ((last_t == 3) & (env == 0)) | ((last_t == 5) & (env == 2)))
+    expected_ends = ((last_t == 3) & (env == 0)) | ((last_t == 5) & (env == 2))
+    np.testing.assert_array_equal(ends_here, expected_ends)
     term = np.asarray(batch.terminated)
     np.testing.assert_array_equal(term[-1], ((last_t == 5) & (env == 2)).astype(np.float32))
     assert term[:-1].sum() == 0
