@@ -164,12 +164,7 @@ class MultiAgentEnv:
     max_contact_points: int = -1
 
     def __init__(self, config: EnvConfig | None = None):
-        self.config = config if config is not None else self.config_cls()
-        if not isinstance(self.config, self.config_cls):
-            raise ValueError(f"{type(self).__name__} needs a {self.config_cls.__name__}")
-        for term in self.reward_terms:
-            if not hasattr(self.config, f"reward_{term}"):
-                raise ValueError(f"{self.config_cls.__name__} lacks the scale reward_{term}")
+        self._set_config(config)
         cfg = self.config
         self.num_agents = self._num_agents()
         names = [f"robot{i}" for i in range(self.num_agents)]
@@ -194,6 +189,16 @@ class MultiAgentEnv:
         self._data0 = mjx.make_data(self.mj_model)
         key = jax.random.PRNGKey(0)
         self.obs_size = int(jax.eval_shape(self.reset, key).obs.shape[-1])
+
+    def _set_config(self, config: EnvConfig | None) -> None:
+        """Stores the task config (default: ``config_cls()``), checking its type and that
+        every reward term has its ``reward_<term>`` scale."""
+        self.config = config if config is not None else self.config_cls()
+        if not isinstance(self.config, self.config_cls):
+            raise ValueError(f"{type(self).__name__} needs a {self.config_cls.__name__}")
+        for term in self.reward_terms:
+            if not hasattr(self.config, f"reward_{term}"):
+                raise ValueError(f"{self.config_cls.__name__} lacks the scale reward_{term}")
 
     # ----------------------------------------------------------------- task hooks
     def _num_agents(self) -> int:

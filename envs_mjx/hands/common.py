@@ -185,12 +185,7 @@ class HandsEnv(MultiAgentEnv):
     def __init__(self, config: HandsConfig | None = None):
         # Mirrors MultiAgentEnv.__init__ without the quadruped robot model: the hands are
         # added by the scene builder and actuated by `_apply_action`.
-        self.config = config if config is not None else self.config_cls()
-        if not isinstance(self.config, self.config_cls):
-            raise ValueError(f"{type(self).__name__} needs a {self.config_cls.__name__}")
-        for term in self.reward_terms:
-            if not hasattr(self.config, f"reward_{term}"):
-                raise ValueError(f"{self.config_cls.__name__} lacks the scale reward_{term}")
+        self._set_config(config)
         cfg = self.config
         self.num_agents = 2
         self.floating = self.placements[0].floating
