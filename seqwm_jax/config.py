@@ -200,7 +200,7 @@ class PlannerConfig:
 class TrainConfig:
     """The data-collection / training schedule (TD-MPC2 style, vectorised)."""
 
-    num_envs: int = 32
+    num_envs: int = 128
     """Environments stepped in parallel (vmapped) by the planner."""
     steps_per_iter: int = 10
     """Control steps per environment collected in one jitted iteration."""
@@ -208,13 +208,13 @@ class TrainConfig:
     """Team env steps to collect (summed over environments)."""
     seed_steps: int = 5_000
     """Random-action team steps collected before learning starts (>= one episode per env)."""
-    utd_ratio: float = 0.1
+    utd_ratio: float = 0.05
     """Gradient updates per collected team step (updates per iter = utd * num_envs * steps)."""
     buffer_size: int = 1_000_000
     """Replay capacity in team transitions."""
-    eval_every: int = 50_000
+    eval_every: int = 40_000
     """Evaluate every this many env steps."""
-    eval_episodes: int = 16
+    eval_episodes: int = 32
     """Parallel evaluation episodes (planner mean actions, fixed agent order)."""
     pretrain_updates: int = 1_000
     """Gradient updates on the seed data before planner-driven collection starts."""
