@@ -233,6 +233,20 @@ class MultiAgentEnv:
         return self.mjx_model
 
     # ------------------------------------------------------------- scene helpers
+    def add_robot_pairs(self, spec: mujoco.MjSpec, walls: Sequence[str],
+                        objects: Sequence[Pair] = ()) -> None:
+        """Declares, robot by robot, its pairs with each of ``objects`` (``Pair`` templates
+        whose ``geom1`` is filled with the robot's geom), with every wall and with every later
+        robot."""
+        geoms = [g[0] for g in self.robots.collision_geoms()]
+        for i, g in enumerate(geoms):
+            for obj in objects:
+                self.add_pair(spec, obj._replace(geom1=g))
+            for wall in walls:
+                self.add_pair(spec, Pair(g, wall, "robot_wall"))
+            for h in geoms[i + 1:]:
+                self.add_pair(spec, Pair(g, h, "robot_robot"))
+
     def add_pair(self, spec: mujoco.MjSpec, pair: Pair) -> None:
         """Declares an explicit contact pair; only declared pairs ever collide."""
         if pair.kind not in self.contact_kinds:

@@ -35,7 +35,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs_mjx import quad_common as qc
-from envs_mjx.base import EnvConfig, MultiAgentEnv, Pair, Transition, _check
+from envs_mjx.base import EnvConfig, MultiAgentEnv, Transition, _check
 
 
 @dataclass(frozen=True)
@@ -135,12 +135,7 @@ class Gate(MultiAgentEnv):
         walls.append(qc.add_box_geom(gate, "gate_lower", (0.0, -off), half))
 
         self.robots.add_to_spec(spec, qc.ROBOT_RGBA)
-        geoms = [g[0] for g in self.robots.collision_geoms()]
-        for i, g in enumerate(geoms):
-            for wall in walls:
-                self.add_pair(spec, Pair(g, wall, "robot_wall"))
-            for h in geoms[i + 1:]:
-                self.add_pair(spec, Pair(g, h, "robot_robot"))
+        self.add_robot_pairs(spec, walls)
         return spec
 
     def _bind(self, mj_model: mujoco.MjModel) -> None:

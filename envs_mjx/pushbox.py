@@ -175,14 +175,9 @@ class PushBox(MultiAgentEnv):
             self.add_pair(spec, Pair(f"box_foot{i}", "floor", "box_env", 3, cfg.box_friction))
         for wall in walls:
             self.add_pair(spec, Pair("box_geom", wall, "box_env"))
-        geoms = [g[0] for g in self.robots.collision_geoms()]
-        for i, g in enumerate(geoms):
-            condim = 3 if cfg.robot_box_friction > 0 else 1
-            self.add_pair(spec, Pair(g, "box_geom", "robot_box", condim, cfg.robot_box_friction))
-            for wall in walls:
-                self.add_pair(spec, Pair(g, wall, "robot_wall"))
-            for h in geoms[i + 1:]:
-                self.add_pair(spec, Pair(g, h, "robot_robot"))
+        condim = 3 if cfg.robot_box_friction > 0 else 1
+        box = Pair("", "box_geom", "robot_box", condim, cfg.robot_box_friction)
+        self.add_robot_pairs(spec, walls, objects=(box,))
         return spec
 
     def _bind(self, mj_model: mujoco.MjModel) -> None:

@@ -153,13 +153,7 @@ class Shepherd(MultiAgentEnv):
         self.robots.add_to_spec(spec, qc.ROBOT_RGBA)
         for wall in walls:
             self.add_pair(spec, Pair("sheep_geom", wall, "sheep_env"))
-        geoms = [g[0] for g in self.robots.collision_geoms()]
-        for i, g in enumerate(geoms):
-            self.add_pair(spec, Pair(g, "sheep_geom", "robot_sheep"))
-            for wall in walls:
-                self.add_pair(spec, Pair(g, wall, "robot_wall"))
-            for h in geoms[i + 1:]:
-                self.add_pair(spec, Pair(g, h, "robot_robot"))
+        self.add_robot_pairs(spec, walls, objects=(Pair("", "sheep_geom", "robot_sheep"),))
         return spec
 
     def _bind(self, mj_model: mujoco.MjModel) -> None:
