@@ -1,9 +1,10 @@
 """Regenerates the learning-result table and figures from the committed CSVs.
 
-Each run lives in ``experiments/results/<task>_<card>_seed<k>/`` with the trainer's
-``eval.csv`` (and ``config.json``). Runs of one ``<task>_<card>`` are seeds of one setting:
-the table gives the final success/return (mean and a 95% normal interval over seeds), the
-figures success vs env steps and vs wall-clock.
+A setting lives in ``experiments/results/<setting>/`` with the trainer's ``config.json`` and
+one ``seed<k>/eval.csv`` per seed (a ``--train.num-seeds`` run writes exactly this layout).
+The table gives the final success and return (mean and a 95% normal interval over seeds) and
+the first evaluation at which the seeds' mean success reached 0.9; the figures show success
+and return vs env steps and vs wall-clock, mean over seeds with the 95% band.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
 """
@@ -14,45 +15,56 @@ import argparse
 import glob
 import math
 import os
-import re
 from collections import defaultdict
+
+import numpy as np
 
 from seqwm_jax.logger import read_csv
 
-
-def _groups(results: str) -> dict[str, list[list[dict[str, float]]]]:
-    groups: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
-    for path in sorted(glob.glob(os.path.join(results, "*_seed*", "eval.csv"))):
-        name = re.sub(r"_seed\d+$", "", os.path.basename(os.path.dirname(path)))
-        groups[name].append(read_csv(path))
-    return groups
+Runs = list[list[dict[str, float]]]  # per seed, its evaluation rows
 
 
-def _mean_ci(values: list[float]) -> tuple[float, float]:
-    mean = sum(values) / len(values)
-    if len(values) < 2:
-        return mean, float("nan")
-    var = sum((v - mean) ** 2 for v in values) / (len(values) - 1)
-    return mean, 1.96 * math.sqrt(var / len(values))
+def _groups(results: str) -> dict[str, Runs]:
+    groups: dict[str, Runs] = defaultdict(list)
+    for path in sorted(glob.glob(os.path.join(results, "*", "seed*", "eval.csv"))):
+        groups[os.path.basename(os.path.dirname(os.path.dirname(path)))].append(read_csv(path))
+    return dict(groups)
 
 
-def table(groups: dict[str, list[list[dict[str, float]]]]) -> str:
-    lines = ["| setting | seeds | env steps | success | return | first step with success ≥ 0.9 |",
-             "| --- | --- | --- | --- | --- | --- |"]
+def mean_ci(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and the half-width of its 95% normal interval (NaN for one seed) along ``axis``."""
+    n = values.shape[axis]
+    mean = values.mean(axis)
+    if n < 2:
+        return mean, np.full_like(mean, np.nan)
+    return mean, 1.96 * values.std(axis, ddof=1) / math.sqrt(n)
+
+
+def _aligned(runs: Runs, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, time_s, values (seeds, evals)) over the evaluations every seed has."""
+    n = min(len(r) for r in runs)
+    steps = np.array([row["env_steps"] for row in runs[0][:n]])
+    times = np.mean([[row["time_s"] for row in r[:n]] for r in runs], axis=0)
+    return steps, times, np.array([[row[key] for row in r[:n]] for r in runs])
+
+
+def table(groups: dict[str, Runs]) -> str:
+    lines = ["| setting | seeds | env steps | wall-clock | success | return | "
+             "first eval with mean success ≥ 0.9 |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    fmt = lambda m, c: f"{m:.2f}" + ("" if math.isnan(c) else f" ± {c:.2f}")  # noqa: E731
     for name, runs in groups.items():
-        finals = [r[-1] for r in runs]
-        s, s_ci = _mean_ci([f["eval/success"] for f in finals])
-        g, g_ci = _mean_ci([f["eval/return"] for f in finals])
-        first = [next((row["env_steps"] for row in r if row["eval/success"] >= 0.9), math.inf)
-                 for r in runs]
-        steps = int(min(f["env_steps"] for f in finals))
-        ci = (lambda c: "" if math.isnan(c) else f" ± {c:.2f}")  # noqa: E731
-        lines.append(f"| {name} | {len(runs)} | {steps:,} | {s:.2f}{ci(s_ci)} | "
-                     f"{g:.1f}{ci(g_ci)} | {max(first):,.0f} |")
+        steps, times, success = _aligned(runs, "eval/success")
+        _, _, ret = _aligned(runs, "eval/return")
+        s, s_ci = mean_ci(success[:, -1])
+        g, g_ci = mean_ci(ret[:, -1])
+        hit = np.flatnonzero(success.mean(0) >= 0.9)
+        first = f"{steps[hit[0]]:,.0f} steps, {times[hit[0]]:.0f} s" if hit.size else "not reached"
+        lines.append(f"| {name} | {len(runs)} | {steps[-1]:,.0f} | {times[-1]:.0f} s | "
+                     f"{fmt(s, s_ci)} | {fmt(g, g_ci)} | {first} |")
     return "\n".join(lines)
 
 
-def figures(groups: dict[str, list[list[dict[str, float]]]], out: str) -> None:
+def figures(groups: dict[str, Runs], out: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -60,20 +72,26 @@ def figures(groups: dict[str, list[list[dict[str, float]]]], out: str) -> None:
 
     os.makedirs(out, exist_ok=True)
     for name, runs in groups.items():
-        fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-        for x_key, ax, label in (("env_steps", axes[0], "env steps"),
-                                 ("time_s", axes[1], "wall-clock (s)")):
-            for i, r in enumerate(runs):
-                ax.plot([row[x_key] for row in r], [row["eval/success"] for row in r],
-                        marker="o", label=f"seed {i}")
-            ax.set_xlabel(label)
-            ax.set_ylabel("eval success")
-            ax.set_ylim(-0.05, 1.05)
-            ax.grid(alpha=0.3)
-        axes[0].legend()
+        fig, axes = plt.subplots(2, 2, figsize=(9, 6))
+        for row, (key, label) in enumerate((("eval/success", "eval success"),
+                                            ("eval/return", "eval return"))):
+            steps, times, values = _aligned(runs, key)
+            mean, ci = mean_ci(values)
+            for ax, x, xlabel in ((axes[row, 0], steps, "env steps (per seed)"),
+                                  (axes[row, 1], times, "wall-clock (s)")):
+                ax.plot(x, mean, marker="o", label=f"mean of {len(runs)} seeds")
+                if len(runs) > 1:
+                    ax.fill_between(x, mean - ci, mean + ci, alpha=0.25, label="95% interval")
+                ax.set_xlabel(xlabel)
+                ax.set_ylabel(label)
+                ax.grid(alpha=0.3)
+            if key == "eval/success":
+                for ax in axes[row]:
+                    ax.set_ylim(-0.05, 1.05)
+        axes[0, 0].legend()
         fig.suptitle(name)
         fig.tight_layout()
-        fig.savefig(os.path.join(out, f"{name}_success.png"), dpi=100)
+        fig.savefig(os.path.join(out, f"{name}.png"), dpi=100)
         plt.close(fig)
 
 

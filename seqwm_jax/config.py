@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 MessageMode = Literal["seq", "dec", "cen"]
 PlannerMode = Literal["sequential", "blocking_free"]
+MatmulPrecision = Literal["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"]
 
 
 def _positive(obj: Any, *names: str) -> None:
@@ -226,11 +228,19 @@ class TrainConfig:
     """Local devices to train on, data-parallel over envs and batch (0 = all)."""
     time_limit_s: float | None = None
     """Stop (after a checkpoint) once the job has run this long; continue with --resume."""
+    num_seeds: int = 1
+    """Independent runs trained together in one program (vmapped): each has its own agent,
+    envs, buffer and keys; run k draws from fold_in(key(seed), k)."""
+    matmul_precision: MatmulPrecision = "default"
+    """Algorithm of the float32 matmuls in collection, updates and evaluation: 'default'
+    (TF32 tensor cores on NVIDIA GPUs), 'F32_F32_F32' (exact float32) or 'BF16_BF16_F32'
+    (bfloat16 inputs, float32 accumulation); see jax.default_matmul_precision."""
 
     def __post_init__(self) -> None:
         _positive(self, "num_envs", "steps_per_iter", "total_env_steps", "buffer_size",
-                  "eval_every", "eval_episodes", "checkpoint_every")
+                  "eval_every", "eval_episodes", "checkpoint_every", "num_seeds")
         _non_negative(self, "seed_steps", "utd_ratio", "pretrain_updates", "devices")
+        _one_of(self, "matmul_precision", typing.get_args(MatmulPrecision))
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import os
+import sys
 import time
 
 from tqdm import tqdm
@@ -65,17 +66,21 @@ def plot_learning_curve(eval_csv: str, out_png: str, title: str = "") -> None:
 class Logger:
     """Progress bar with env steps, success, return, steps/s and ETA; CSV + TensorBoard."""
 
-    def __init__(self, run_dir: str, total_env_steps: int, progress: bool = True):
+    def __init__(self, run_dir: str, total_env_steps: int, progress: bool = True,
+                 label: str = ""):
         from tensorboardX import SummaryWriter
 
         self.run_dir = run_dir
         self.metrics = CsvLog(os.path.join(run_dir, "metrics.csv"))
         self.evals = CsvLog(os.path.join(run_dir, "eval.csv"))
         self.tb = SummaryWriter(run_dir)
+        # Redrawn live on a terminal; into a log file (no tty) once every 30 s only.
         self.bar = tqdm(total=total_env_steps, unit="step", dynamic_ncols=True,
-                        disable=not progress, smoothing=0.1)
+                        disable=not progress, smoothing=0.1,
+                        mininterval=0.1 if sys.stderr.isatty() else 30.0)
         self.last_eval: dict[str, float] = {}
         self.start = time.time()
+        self.label = label or os.path.basename(os.path.dirname(run_dir))
 
     def log(self, env_steps: int, scalars: dict[str, float]) -> None:
         row = {"env_steps": env_steps, "time_s": time.time() - self.start, **scalars}
@@ -86,8 +91,8 @@ class Logger:
             self.last_eval = {k: v for k, v in scalars.items() if k.startswith("eval/")}
             self.evals.write({"env_steps": env_steps, "time_s": row["time_s"], **self.last_eval})
             plot_learning_curve(self.evals.path, os.path.join(self.run_dir, "learning_curve.png"),
-                                title=os.path.basename(os.path.dirname(self.run_dir)))
-            tqdm.write(f"eval @ {env_steps} steps ({row['time_s']:.0f} s): success "
+                                title=self.label)
+            tqdm.write(f"[{self.label}] eval @ {env_steps} steps ({row['time_s']:.0f} s): success "
                        f"{self.last_eval.get('eval/success', float('nan')):.2f}, return "
                        f"{self.last_eval.get('eval/return', float('nan')):.1f}, "
                        f"{scalars.get('steps_per_s', 0.0):.0f} steps/s")

@@ -7,6 +7,10 @@ world-model updates. A traced ``phase`` selects seeding (random actions, no upda
 pretraining (updates only) or training, so all three share one compilation. The host loop in
 :func:`train` only evaluates, logs and checkpoints.
 
+``train.num_seeds`` independent runs train together: every leaf of the state has a leading seed
+axis and the iteration is the single-run iteration ``vmap``-ed over it, so seeds share each
+kernel launch (the small update matmuls get wider, not more numerous).
+
 Usage: ``python -m seqwm_jax.train --task gate --preset smoke`` (``--help`` lists every option).
 """
 
@@ -53,7 +57,10 @@ class EpisodeStats:
 
 @struct.dataclass
 class TrainState:
-    """Everything that changes during training; a checkpoint is exactly this pytree."""
+    """Everything that changes during training; a checkpoint is exactly this pytree.
+
+    Shapes are those of one run; the trainer's states carry a leading seed axis on every leaf.
+    """
 
     agent: AgentState
     planner: PlannerState  # batched over envs (E, ...)
@@ -87,30 +94,57 @@ class Trainer:
         sharding.check_divisible("UpdateConfig.batch_size", cfg.update.batch_size, self.mesh)
         self.state_sharding = self._state_sharding()
         rep = sharding.replicated(self.mesh)
-        self.iteration = jax.jit(self._iteration, donate_argnums=0,
+        self.iteration = jax.jit(self._iteration_seeds, donate_argnums=0,
                                  in_shardings=(self.state_sharding, rep),
                                  out_shardings=(self.state_sharding, rep))
-        self.evaluate = jax.jit(self._evaluate)
+        self.evaluate = jax.jit(self._evaluate_seeds)
         self.traces = 0  # incremented at trace time: the retrace test reads it
+
+    def _precision(self):
+        """Context fixing the float32 matmul algorithm of everything traced inside it."""
+        p = self.cfg.train.matmul_precision
+        return jax.default_matmul_precision(None if p == "default" else p)
+
+    def _iteration_seeds(self, ts: TrainState, phase: jax.Array) -> tuple[TrainState, dict]:
+        """:meth:`_iteration` of every seed at once; metrics get a leading seed axis."""
+        self.traces += 1
+        with self._precision():
+            return jax.vmap(self._iteration, in_axes=(0, None))(ts, phase)
+
+    def _evaluate_seeds(self, params: Any, keys: jax.Array) -> dict[str, jax.Array]:
+        """:meth:`_evaluate` of every seed's parameters, one key each: (S,) metrics."""
+        with self._precision():
+            return jax.vmap(self._evaluate)(params, keys)
 
     # ------------------------------------------------------------------ state
     def _state_sharding(self) -> TrainState:
-        """Env-axis pieces split over the mesh, learner pieces replicated (seqwm_jax.sharding)."""
-        shape = jax.eval_shape(self._init, jax.random.key(0))
+        """Env-axis pieces split over the mesh, learner pieces replicated (seqwm_jax.sharding).
+
+        Axis 0 of every leaf is the seed; envs are axis 1 (axis 2 of the buffer's rows).
+        """
+        shape = jax.eval_shape(self._init_seeds, jax.random.key(0))
         mesh, tree = self.mesh, sharding.tree_shardings
+        rep = sharding.replicated(mesh)
         return TrainState(
-            agent=tree(shape.agent, mesh, None), planner=tree(shape.planner, mesh, 0),
-            env=tree(shape.env, mesh, 0),
-            buffer=replay.ReplayBuffer(tree(shape.buffer.data, mesh, 1),
-                                       sharding.replicated(mesh), sharding.replicated(mesh)),
-            stats=tree(shape.stats, mesh, 0), key=sharding.replicated(mesh),
-            env_steps=sharding.replicated(mesh), iteration=sharding.replicated(mesh))
+            agent=tree(shape.agent, mesh, None), planner=tree(shape.planner, mesh, 1),
+            env=tree(shape.env, mesh, 1),
+            buffer=replay.ReplayBuffer(tree(shape.buffer.data, mesh, 2), rep, rep),
+            stats=tree(shape.stats, mesh, 1), key=rep, env_steps=rep, iteration=rep)
 
     def init(self, key: jax.Array) -> TrainState:
-        """Fresh agent, planner states, envs and an empty buffer, placed on the mesh."""
-        return jax.device_put(self._init(key), self.state_sharding)
+        """Fresh agents, planner states, envs and empty buffers of every seed, on the mesh."""
+        return jax.device_put(self._init_seeds(key), self.state_sharding)
+
+    def seed_keys(self, key: jax.Array) -> jax.Array:
+        """(S,) keys: run k of any multi-seed job draws from ``fold_in(key, k)``."""
+        return jax.vmap(lambda k: jax.random.fold_in(key, k))(
+            jnp.arange(self.cfg.train.num_seeds))
+
+    def _init_seeds(self, key: jax.Array) -> TrainState:
+        return jax.vmap(self._init)(self.seed_keys(key))
 
     def _init(self, key: jax.Array) -> TrainState:
+        """One run's fresh state (no seed axis)."""
         tc, spec = self.cfg.train, self.spec
         k_agent, k_env, k_run = jax.random.split(key, 3)
         _, agent = make_agent(self.cfg, spec, k_agent)
@@ -200,8 +234,7 @@ class Trainer:
         return agent, jax.tree.map(jnp.mean, metrics)
 
     def _iteration(self, ts: TrainState, phase: jax.Array) -> tuple[TrainState, dict]:
-        """One jitted iteration: collect (unless pretraining), insert, update (unless seeding)."""
-        self.traces += 1
+        """One run's iteration: collect (unless pretraining), insert, update (unless seeding)."""
         key, k_collect, k_update = jax.random.split(jax.random.wrap_key_data(ts.key), 3)
 
         def collect(ts):
@@ -292,12 +325,29 @@ def load_config(run_dir: str) -> Config:
         return config_from_json(json.load(f))
 
 
+def seed_dirs(run_dir: str, num_seeds: int) -> list[str]:
+    """Where each seed's logs go: the run dir itself for one seed, ``seed<k>/`` for several."""
+    if num_seeds == 1:
+        return [run_dir]
+    paths = [os.path.join(run_dir, f"seed{k}") for k in range(num_seeds)]
+    for path in paths:
+        os.makedirs(path, exist_ok=True)
+    return paths
+
+
+def _per_seed(metrics: dict[str, jax.Array], num_seeds: int) -> list[dict[str, float]]:
+    """(S,)-shaped device metrics -> one dict of floats per seed (a single host transfer)."""
+    host = jax.device_get(metrics)
+    return [{k: float(v[s]) for k, v in host.items()} for s in range(num_seeds)]
+
+
 def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
           stop_after_iterations: int | None = None,
           make_env: EnvFactory | None = None,
           trainer: Trainer | None = None) -> dict[str, Any]:
     """Runs (or resumes) a whole training job; returns the final evaluation and the run dir.
 
+    The returned ``eval/*`` figures are means over seeds; ``seeds`` holds each seed's.
     ``stop_after_iterations`` ends the job early after a checkpoint (tests use it to simulate
     a killed run); ``make_env(auto_reset)`` replaces ``envs_mjx.make(cfg.task)``; a prebuilt
     ``trainer`` for the same config reuses its compiled functions.
@@ -317,33 +367,35 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
     ts = trainer.init(jax.random.key(cfg.seed))
     run_dir = resume or _run_dir(cfg)
     if resume is not None:
-        restored, _meta = checkpoint.restore(run_dir, ts)
-        ts = restored
+        ts, _meta = checkpoint.restore(run_dir, ts)
     else:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump(config_to_json(cfg), f, indent=2)
-    logger = Logger(run_dir, cfg.train.total_env_steps, progress=progress)
     tc = cfg.train
-    env_steps, it = int(ts.env_steps), int(ts.iteration)
+    loggers = [Logger(d, tc.total_env_steps, progress=progress and k == 0,
+                      label=f"{cfg.task} seed {cfg.seed}.{k}" if tc.num_seeds > 1 else cfg.task)
+               for k, d in enumerate(seed_dirs(run_dir, tc.num_seeds))]
+    env_steps, it = int(ts.env_steps[0]), int(ts.iteration[0])
     next_eval = (env_steps // tc.eval_every + 1) * tc.eval_every
     next_ckpt = (env_steps // tc.checkpoint_every + 1) * tc.checkpoint_every
-    eval_metrics: dict[str, float] = {}
+    evals: list[dict[str, float]] = [{} for _ in loggers]
     start, start_steps = time.time(), env_steps
     while env_steps < tc.total_env_steps:
         phase = trainer.phase(env_steps, it)
         ts, metrics = trainer.iteration(ts, jnp.int32(phase))
-        env_steps, it = int(ts.env_steps), int(ts.iteration)
-        scalars = {k: float(v) for k, v in metrics.items()}
-        scalars["steps_per_s"] = (env_steps - start_steps) / max(time.time() - start, 1e-9)
-        scalars["phase"] = phase
+        rows = _per_seed(metrics, tc.num_seeds)
+        env_steps, it = int(ts.env_steps[0]), int(ts.iteration[0])
+        shared = {"steps_per_s": (env_steps - start_steps) / max(time.time() - start, 1e-9),
+                  "phase": phase}
         done = env_steps >= tc.total_env_steps
         if env_steps >= next_eval or done:
             k_eval = jax.random.fold_in(jax.random.key(cfg.seed + 1), it)
-            eval_metrics = {k: float(v) for k, v in
-                            trainer.evaluate(ts.agent.params, k_eval).items()}
-            scalars.update(eval_metrics)
+            evals = _per_seed(trainer.evaluate(ts.agent.params, trainer.seed_keys(k_eval)),
+                              tc.num_seeds)
+            rows = [dict(r, **e) for r, e in zip(rows, evals, strict=True)]
             next_eval += tc.eval_every
-        logger.log(env_steps, scalars)
+        for logger, row in zip(loggers, rows, strict=True):
+            logger.log(env_steps, dict(row, **shared))
         stop = stop_after_iterations is not None and it >= stop_after_iterations
         stop |= tc.time_limit_s is not None and time.time() - start > tc.time_limit_s
         if env_steps >= next_ckpt or done or stop:
@@ -351,9 +403,11 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
             next_ckpt += tc.checkpoint_every
         if stop:
             break
-    logger.close()
-    return {"run_dir": run_dir, "env_steps": env_steps, "iterations": it, **eval_metrics,
-            "state": ts}
+    for logger in loggers:
+        logger.close()
+    mean = {k: sum(e[k] for e in evals) / len(evals) for k in evals[0]}
+    return {"run_dir": run_dir, "env_steps": env_steps, "iterations": it, **mean,
+            "seeds": evals, "state": ts}
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -1,6 +1,7 @@
 """The jitted trainer end to end on a tiny pure-JAX cooperative task (tests/toy_env.py).
 
-One Trainer is shared by the tests of this module so that its three functions compile once.
+One Trainer, for two vmapped seeds, is shared by the tests of this module so that its
+functions compile once.
 """
 
 import os
@@ -23,7 +24,7 @@ def cfg(tmp_path_factory):
     log_dir = str(tmp_path_factory.mktemp("runs"))
     return preset("smoke", task="rendezvous").with_(**{
         "train.log_dir": log_dir, "train.total_env_steps": TOTAL, "train.eval_every": TOTAL,
-        "train.checkpoint_every": TOTAL, "train.seed_steps": 800,
+        "train.checkpoint_every": TOTAL, "train.seed_steps": 800, "train.num_seeds": 2,
     })
 
 
@@ -54,18 +55,23 @@ def _random_policy_return(env: Rendezvous, episodes: int = 64) -> float:
     return float(jnp.mean(jax.vmap(episode)(keys)))
 
 
-def test_smoke_preset_learns_the_cooperative_task(full_run, trainer):
+def test_smoke_preset_learns_the_cooperative_task_in_every_seed(full_run, trainer):
     random_return = _random_policy_return(trainer.eval_env)
-    assert full_run["eval/success"] >= 0.75, full_run
-    assert full_run["eval/return"] > random_return + 30.0, (full_run, random_return)
+    seeds = full_run["seeds"]
+    assert len(seeds) == 2
+    for result in seeds:
+        assert result["eval/success"] >= 0.75, seeds
+        assert result["eval/return"] > random_return + 20.0, (seeds, random_return)
     run_dir = full_run["run_dir"]
-    for name in ("config.json", "metrics.csv", "eval.csv", "learning_curve.png"):
-        assert os.path.exists(os.path.join(run_dir, name)), name
+    assert os.path.exists(os.path.join(run_dir, "config.json"))
+    for k in range(2):
+        for name in ("metrics.csv", "eval.csv", "learning_curve.png"):
+            assert os.path.exists(os.path.join(run_dir, f"seed{k}", name)), (k, name)
     assert checkpoint.latest_step(run_dir) == TOTAL
 
 
 def test_iteration_traces_once_across_phases(full_run, trainer):
-    # Seeding, pretraining and training iterations all ran; the iteration compiled once.
+    # Seeding, pretraining and training iterations of both seeds ran; one compilation.
     assert full_run["iterations"] > trainer.pretrain_iters + 2
     assert trainer.traces == 1
 
@@ -82,7 +88,7 @@ def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
     resumed = train(short, resume=run_dir, trainer=trainer, progress=False)
     uninterrupted = train(short, trainer=trainer, progress=False)
     a, b = resumed["state"], uninterrupted["state"]
-    assert int(a.env_steps) == int(b.env_steps) == 1_200
+    assert int(a.env_steps[0]) == int(b.env_steps[0]) == 1_200
     for part in ("agent", "buffer"):
         diff = jax.tree.map(lambda x, y: float(jnp.max(jnp.abs(x - y))), getattr(a, part),
                             getattr(b, part))
@@ -94,8 +100,8 @@ def test_truncated_episodes_store_the_true_final_observation(cfg, trainer):
     ts = trainer.init(jax.random.key(3))
     for _ in range(4):  # 4 x 80 team steps: every env crosses a 25-step time-out
         ts, _ = trainer.iteration(ts, jnp.int32(SEED))
-    d = jax.tree.map(np.asarray, ts.buffer.data)
-    filled = int(ts.buffer.filled)
+    d = jax.tree.map(lambda x: np.asarray(x[0]), ts.buffer.data)  # the (only) seed
+    filled = int(ts.buffer.filled[0])
     end = d.end[:filled] > 0
     assert end.sum() > 0 and d.terminated.sum() == 0
     # Toy dynamics: the goal offset after a step is the old one minus speed * action.

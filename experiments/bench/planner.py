@@ -145,8 +145,40 @@ def _setup(size: str, n: int, teams: int, pcfg: PlannerConfig, args):
     return _CACHE[key]
 
 
-def bench_one(size: str, n: int, teams: int, pcfg_over: dict, args) -> dict:
+def _precision(name: str):
+    """jax.default_matmul_precision context; 'default' leaves XLA's choice (TF32 on NVIDIA)."""
+    return jax.default_matmul_precision(None if name == "default" else name)
+
+
+def bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
+              precision: str = "default") -> dict:
     """Times one configuration; ``teams`` = 0 means one unbatched team."""
+    with _precision(precision):
+        return {**_bench_one(size, n, teams, pcfg_over, args), "precision": precision}
+
+
+def action_agreement(size: str, teams: int, precisions: list[str], args) -> dict:
+    """How much a matmul precision moves the planned actions, against sampling noise.
+
+    Same parameters, states, observations and keys for every precision: mean |a_p - a_default|
+    over teams, agents and action dims, beside the default precision's own spread between two
+    different keys (what re-sampling the MPPI noise alone changes).
+    """
+    _, pcfg = SIZES[size]
+    _, params, obs, state, step = _setup(size, 2, teams, pcfg, args)
+    keys = jax.random.split(jax.random.key(7), teams)
+    acts = {}
+    for p in precisions:
+        with _precision(p):
+            acts[p] = step(params, state, obs, keys)[0]
+    with _precision("default"):
+        other = step(params, state, obs, jax.random.split(jax.random.key(8), teams))[0]
+    ref = acts["default"]
+    return {"teams": teams, "resample_noise": float(jnp.mean(jnp.abs(other - ref))),
+            **{f"diff_{p}": float(jnp.mean(jnp.abs(a - ref))) for p, a in acts.items()}}
+
+
+def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args) -> dict:
     wcfg, pcfg = SIZES[size]
     pcfg = dataclasses.replace(pcfg, **pcfg_over)
     wm, params, obs, state, step = _setup(size, n, teams, pcfg, args)
@@ -215,6 +247,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--skip", nargs="*", default=[],
                         choices=["latency", "throughput", "agents", "kl", "matmul"])
+    parser.add_argument("--precisions", nargs="+", default=["default"],
+                        choices=["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"],
+                        help="matmul algorithms to time (latency, throughput) and compare")
     parser.add_argument("--out", default="experiments/results/bench_planner.json")
     args = parser.parse_args()
     if args.smoke:
@@ -243,23 +278,28 @@ def main() -> None:
         record["matmul_tflops_fp32"] = matmul_tflops(1024 if on_cpu else 8192)
         print(f"matmul fp32 (default precision): {record['matmul_tflops_fp32']:.3g} TFLOP/s")
         write()
-    cols = ["size", "n", "teams", "mode", "kl_threshold", "ms", "mean_iterations",
+    cols = ["size", "n", "teams", "mode", "kl_threshold", "precision", "ms", "mean_iterations",
             "team_steps_per_s", "tflops_dense", "tflops_executed", "first_call_s"]
     plans = {
-        "latency": [(s, 2, 0, {}) for s in args.sizes],
-        "throughput": [(big, 2, t, {}) for t in args.teams],
-        "agents": [(big, n, 0, {"mode": m}) for m in ("blocking_free", "sequential")
+        "latency": [(s, 2, 0, {}, p) for s in args.sizes for p in args.precisions],
+        "throughput": [(big, 2, t, {}, p) for t in args.teams for p in args.precisions],
+        "agents": [(big, n, 0, {"mode": m}, "default") for m in ("blocking_free", "sequential")
                    for n in args.agents],
-        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)})
+        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)}, "default")
                for k in args.kl],
     }
+    if len(args.precisions) > 1:
+        record["action_agreement"] = action_agreement(
+            big, 64, ["default", *[p for p in args.precisions if p != "default"]], args)
+        print("actions vs default precision:", record["action_agreement"], flush=True)
+        write()
     for name, runs in plans.items():
         if name in args.skip:
             continue
         print(f"\n== {name}", flush=True)
         rows = record[name] = []
-        for size, n, teams, over in runs:
-            rows.append(bench_one(size, n, teams, over, args))
+        for size, n, teams, over, precision in runs:
+            rows.append(bench_one(size, n, teams, over, args, precision))
             if name == "kl":
                 rows[-1]["time_saved_vs_first"] = 1.0 - rows[-1]["ms"] / rows[0]["ms"]
             table = _table(rows[-1:], cols).splitlines()

@@ -3,9 +3,12 @@
 Both are timed on the real jitted iteration of :class:`seqwm_jax.train.Trainer`:
 updates/s from the pretraining phase (a ``lax.scan`` of sequential updates on replay batches,
 no collection); env steps/s from the training phase with a single update per iteration (so it
-is almost all planner + MJX collection). Medians of repeated calls after warm-up.
+is almost all planner + MJX collection). Medians of repeated calls after warm-up. Each figure
+is measured for every ``--seeds`` count (runs vmapped in one program; rates are per program and
+per seed-run) and every ``--precisions`` matmul algorithm, with the losses of the last timed
+update call beside it so a faster precision that learns worse shows.
 
-    python -m experiments.bench.train --preset default --task gate
+    python -m experiments.bench.train --preset default --task gate --seeds 1 3
     python -m experiments.bench.train --preset smoke        # CPU check
 """
 
@@ -44,15 +47,24 @@ def _seeded(trainer: Trainer, seed: int):
     return ts
 
 
+def _variant(cfg, seeds: int, precision: str) -> dict:
+    return {"num_seeds": seeds, "precision": precision}
+
+
 def bench_updates(cfg, updates_per_call: int, repeats: int) -> dict:
     tc = cfg.train
     utd = updates_per_call / (tc.num_envs * tc.steps_per_iter)
     trainer = Trainer(cfg.with_(**{"train.utd_ratio": utd}))
     ts = _seeded(trainer, cfg.seed)
-    _, t = _time(trainer.iteration, ts, jax.numpy.int32(PRETRAIN), repeats)
-    return {"updates_per_call": trainer.num_updates, "seconds_per_call": t,
+    ts, t = _time(trainer.iteration, ts, jax.numpy.int32(PRETRAIN), repeats)
+    _, metrics = trainer.iteration(ts, jax.numpy.int32(PRETRAIN))
+    losses = {k: float(jax.numpy.mean(v)) for k, v in metrics.items() if "loss" in k}
+    return {**_variant(cfg, tc.num_seeds, tc.matmul_precision),
+            "updates_per_call": trainer.num_updates, "seconds_per_call": t,
             "updates_per_s": trainer.num_updates / t,
-            "batch_size": cfg.update.batch_size, "horizon": cfg.update.horizon}
+            "seed_updates_per_s": tc.num_seeds * trainer.num_updates / t,
+            "batch_size": cfg.update.batch_size, "horizon": cfg.update.horizon,
+            "losses_after": losses}
 
 
 def bench_collection(cfg, repeats: int) -> dict:
@@ -60,8 +72,9 @@ def bench_collection(cfg, repeats: int) -> dict:
     trainer = Trainer(cfg.with_(**{"train.utd_ratio": 1.0 / (tc.num_envs * tc.steps_per_iter)}))
     ts = _seeded(trainer, cfg.seed)
     _, t = _time(trainer.iteration, ts, jax.numpy.int32(TRAIN), repeats)
-    steps = tc.num_envs * tc.steps_per_iter
-    return {"num_envs": tc.num_envs, "steps_per_iter": tc.steps_per_iter,
+    steps = tc.num_envs * tc.steps_per_iter * tc.num_seeds
+    return {**_variant(cfg, tc.num_seeds, tc.matmul_precision),
+            "num_envs": tc.num_envs, "steps_per_iter": tc.steps_per_iter,
             "seconds_per_call": t, "env_steps_per_s": steps / t,
             "agent_steps_per_s": steps * trainer.spec.num_agents / t}
 
@@ -74,27 +87,37 @@ def main() -> None:
                         help="collection batch sizes (default: the preset's)")
     parser.add_argument("--updates-per-call", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1],
+                        help="seed-runs vmapped in one program")
+    parser.add_argument("--precisions", nargs="+", default=["default"],
+                        help="TrainConfig.matmul_precision values")
+    parser.add_argument("--skip", nargs="*", default=[], choices=["updates", "collection"])
     parser.add_argument("--out", default="experiments/results/bench_train.json")
     args = parser.parse_args()
-    cfg = preset(args.preset, task=args.task)
-    rows = {"updates": bench_updates(cfg, args.updates_per_call, args.repeats), "collection": []}
-    for n in args.num_envs or [cfg.train.num_envs]:
-        c = cfg.with_(**{"train.num_envs": n, "train.seed_steps": n * cfg.train.steps_per_iter})
-        rows["collection"].append(bench_collection(c, args.repeats))
+    base = preset(args.preset, task=args.task)
     result = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
               "date": datetime.date.today().isoformat(), "task": args.task,
-              "preset": args.preset, **rows}
-    u = rows["updates"]
-    print(f"device {result['device']}  task {args.task}  preset {args.preset}")
-    print(f"updates/s: {u['updates_per_s']:.1f}  (batch {u['batch_size']}, H {u['horizon']}, "
-          f"{u['updates_per_call']} per call, {u['seconds_per_call'] * 1e3:.1f} ms)")
-    print(f"{'num_envs':>9} {'env steps/s':>12} {'agent steps/s':>14} {'ms/iter':>9}")
-    for c in rows["collection"]:
-        print(f"{c['num_envs']:>9} {c['env_steps_per_s']:>12.0f} {c['agent_steps_per_s']:>14.0f} "
-              f"{c['seconds_per_call'] * 1e3:>9.1f}")
+              "preset": args.preset, "updates": [], "collection": []}
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
+    print(f"device {result['device']}  task {args.task}  preset {args.preset}", flush=True)
+    for seeds in args.seeds:
+        for precision in args.precisions:
+            cfg = base.with_(**{"train.num_seeds": seeds, "train.matmul_precision": precision})
+            if "updates" not in args.skip:
+                u = bench_updates(cfg, args.updates_per_call, args.repeats)
+                result["updates"].append(u)
+                print(f"seeds {seeds} {precision}: {u['updates_per_s']:.1f} updates/s "
+                      f"({u['seed_updates_per_s']:.1f} seed-updates/s; batch "
+                      f"{u['batch_size']}, H {u['horizon']}, {u['updates_per_call']} per call) "
+                      f"losses {u['losses_after']}", flush=True)
+            for n in [] if "collection" in args.skip else args.num_envs or [cfg.train.num_envs]:
+                c = bench_collection(cfg.with_(**{"train.num_envs": n, "train.seed_steps":
+                                                  n * cfg.train.steps_per_iter}), args.repeats)
+                result["collection"].append(c)
+                print(f"seeds {seeds} {precision}: {n} envs {c['env_steps_per_s']:.0f} env "
+                      f"steps/s ({c['seconds_per_call'] * 1e3:.1f} ms/iter)", flush=True)
+            with open(args.out, "w") as f:  # after every variant: a cut-short run keeps rows
+                json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":
