@@ -388,7 +388,8 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
         shared = {"steps_per_s": (env_steps - start_steps) / max(time.time() - start, 1e-9),
                   "phase": phase}
         done = env_steps >= tc.total_env_steps
-        if env_steps >= next_eval or done:
+        timed_out = tc.time_limit_s is not None and time.time() - start > tc.time_limit_s
+        if env_steps >= next_eval or done or timed_out:  # a time-limited job ends evaluated
             k_eval = jax.random.fold_in(jax.random.key(cfg.seed + 1), it)
             evals = _per_seed(trainer.evaluate(ts.agent.params, trainer.seed_keys(k_eval)),
                               tc.num_seeds)
@@ -396,8 +397,7 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
             next_eval += tc.eval_every
         for logger, row in zip(loggers, rows, strict=True):
             logger.log(env_steps, dict(row, **shared))
-        stop = stop_after_iterations is not None and it >= stop_after_iterations
-        stop |= tc.time_limit_s is not None and time.time() - start > tc.time_limit_s
+        stop = timed_out or (stop_after_iterations is not None and it >= stop_after_iterations)
         if env_steps >= next_ckpt or done or stop:
             checkpoint.save(run_dir, env_steps, ts, {"env_steps": env_steps, "iteration": it})
             next_ckpt += tc.checkpoint_every
