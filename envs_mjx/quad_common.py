@@ -52,13 +52,19 @@ def add_wall_plane(
     """A vertical wall through ``point`` (x, y) whose free side faces ``normal`` (x, y)."""
     quat = np.zeros(4)
     mujoco.mju_quatZ2Vec(quat, np.array([normal[0], normal[1], 0.0]))
+    # The plane's local x lands vertical or horizontal depending on the normal: give the
+    # height to whichever local axis is vertical (visual only; ±y walls used to stand 2L tall).
+    local_x = np.zeros(3)
+    mujoco.mju_rotVecQuat(local_x, np.array([1.0, 0.0, 0.0]), quat)
+    vertical_x = abs(local_x[2]) > 0.5
+    size = [WALL_HALF_HEIGHT, half_length] if vertical_x else [half_length, WALL_HALF_HEIGHT]
     spec.worldbody.add_geom(
         name=name,
         type=mujoco.mjtGeom.mjGEOM_PLANE,
         pos=[point[0], point[1], WALL_HALF_HEIGHT],
         quat=quat.tolist(),
         # Plane size is visual only (collision is the infinite half-space).
-        size=[WALL_HALF_HEIGHT, half_length, 0.05],
+        size=[*size, 0.05],
         rgba=list(WALL_RGBA),
         contype=0,
         conaffinity=0,
