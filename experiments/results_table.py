@@ -4,9 +4,12 @@ A setting lives in ``experiments/results/<setting>/`` with the trainer's ``confi
 one ``seed<k>/eval.csv`` per seed (a ``--train.num-seeds`` run writes exactly this layout).
 The table gives the final success and return (mean and a 95% normal interval over seeds) and
 the first evaluation at which the seeds' mean success reached 0.9; the figures show success
-and return vs env steps and vs wall-clock, mean over seeds with the 95% band.
+and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A second table
+compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
+finished by a common env step, which also covers runs that stopped before an evaluation.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
+        [--train-steps 19200]
 """
 
 from __future__ import annotations
@@ -24,9 +27,9 @@ from seqwm_jax.logger import read_csv
 Runs = list[list[dict[str, float]]]  # per seed, its evaluation rows
 
 
-def _groups(results: str) -> dict[str, Runs]:
+def _groups(results: str, csv_name: str = "eval.csv") -> dict[str, Runs]:
     groups: dict[str, Runs] = defaultdict(list)
-    for path in sorted(glob.glob(os.path.join(results, "*", "seed*", "eval.csv"))):
+    for path in sorted(glob.glob(os.path.join(results, "*", "seed*", csv_name))):
         groups[os.path.basename(os.path.dirname(os.path.dirname(path)))].append(read_csv(path))
     return dict(groups)
 
@@ -61,6 +64,32 @@ def table(groups: dict[str, Runs]) -> str:
         first = f"{steps[hit[0]]:,.0f} steps, {times[hit[0]]:.0f} s" if hit.size else "not reached"
         lines.append(f"| {name} | {len(runs)} | {steps[-1]:,.0f} | {times[-1]:.0f} s | "
                      f"{fmt(s, s_ci)} | {fmt(g, g_ci)} | {first} |")
+    return "\n".join(lines)
+
+
+def training_success(rows: list[dict[str, float]], upto: float) -> tuple[float, float]:
+    """(success rate, episodes) over one seed's training episodes finished by env step ``upto``.
+
+    Each ``metrics.csv`` row holds the mean success of the episodes that ended in its
+    iteration; weighting by their count gives the rate over all of them.
+    """
+    rows = [r for r in rows if r["env_steps"] <= upto and r.get("episodes", 0) > 0]
+    episodes = sum(r["episodes"] for r in rows)
+    hits = sum(r["episode_success"] * r["episodes"] for r in rows)
+    return (hits / episodes if episodes else float("nan")), episodes
+
+
+def training_table(groups: dict[str, Runs], upto: float) -> str:
+    lines = [f"| setting | seeds | training episodes by step {upto:,.0f} | success (sampled "
+             "actions) | per seed |", "| --- | --- | --- | --- | --- |"]
+    for name, runs in groups.items():
+        if max(r[-1]["env_steps"] for r in runs) < upto:
+            continue  # the setting did not get that far
+        rates, counts = zip(*(training_success(r, upto) for r in runs), strict=True)
+        m, ci = mean_ci(np.array(rates))
+        ci_text = "" if math.isnan(ci) else f" ± {ci:.2f}"
+        lines.append(f"| {name} | {len(runs)} | {int(sum(counts))} | {m:.2f}{ci_text} | "
+                     f"{', '.join(f'{x:.2f}' for x in rates)} |")
     return "\n".join(lines)
 
 
@@ -99,9 +128,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", default="experiments/results")
     parser.add_argument("--figures", default="docs/figures")
+    parser.add_argument("--train-steps", type=float, default=19_200,
+                        help="env step (per seed) up to which training episodes are compared")
     args = parser.parse_args()
     groups = _groups(args.results)
     print(table(groups))
+    print()
+    print(training_table(_groups(args.results, "metrics.csv"), args.train_steps))
     figures(groups, args.figures)
 
 
