@@ -228,6 +228,9 @@ class TrainConfig:
     """Local devices to train on, data-parallel over envs and batch (0 = all)."""
     time_limit_s: float | None = None
     """Stop (after a checkpoint) once the job has run this long; continue with --resume."""
+    compile_cache: bool = True
+    """CLI runs keep compiled programs in <log_dir>/.jax_cache (JAX's persistent compilation
+    cache; $JAX_COMPILATION_CACHE_DIR wins), so a repeated config skips its compilation."""
     num_seeds: int = 1
     """Independent runs trained together in one program (vmapped): each has its own agent,
     envs, buffer and keys; run k draws from fold_in(key(seed), k)."""

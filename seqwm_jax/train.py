@@ -313,7 +313,7 @@ def _traced_part(cfg: Config) -> Config:
     """``cfg`` without the host-only schedule fields (they never reach a jitted function)."""
     return cfg.with_(**{"train.total_env_steps": 1, "train.eval_every": 1,
                         "train.checkpoint_every": 1, "train.log_dir": "",
-                        "train.time_limit_s": None})
+                        "train.time_limit_s": None, "train.compile_cache": True})
 
 
 def load_config(run_dir: str) -> Config:
@@ -358,8 +358,8 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
         saved = load_config(resume)
         if _traced_part(saved) != _traced_part(cfg):
             raise ValueError(f"--resume {resume}: only the schedule options (total_env_steps, "
-                             "eval_every, checkpoint_every, log_dir, time_limit_s) may differ "
-                             "from the run's config.json")
+                             "eval_every, checkpoint_every, log_dir, time_limit_s, "
+                             "compile_cache) may differ from the run's config.json")
     if trainer is None:
         trainer = Trainer(cfg, make_env)
     elif _traced_part(trainer.cfg) != _traced_part(cfg):
@@ -410,6 +410,13 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
             "seeds": evals, "state": ts}
 
 
+def use_compile_cache(path: str) -> None:
+    """Turns on JAX's persistent compilation cache in ``path`` for programs that take > 2 s to
+    compile (the iteration takes 60-110 s on a GPU; a repeated config then loads it)."""
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """CLI: ``--preset NAME`` and ``--resume RUN_DIR`` first, then every Config field."""
     import argparse
@@ -426,6 +433,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                    description=f"SeqWM training (preset {known.preset!r}; also: --preset "
                                "{default,smoke}; --resume RUN_DIR continues a run, where only "
                                "schedule options such as --train.total-env-steps may change)")
+    if cfg.train.compile_cache:
+        use_compile_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR")
+                          or os.path.join(cfg.train.log_dir, ".jax_cache"))
     result = train(cfg, resume=known.resume)
     result.pop("state")
     print(json.dumps(result, indent=2))
