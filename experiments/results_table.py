@@ -27,7 +27,7 @@ from seqwm_jax.logger import read_csv
 Runs = list[list[dict[str, float]]]  # per seed, its evaluation rows
 
 
-def _groups(results: str, csv_name: str = "eval.csv") -> dict[str, Runs]:
+def load_groups(results: str, csv_name: str = "eval.csv") -> dict[str, Runs]:
     groups: dict[str, Runs] = defaultdict(list)
     for path in sorted(glob.glob(os.path.join(results, "*", "seed*", csv_name))):
         groups[os.path.basename(os.path.dirname(os.path.dirname(path)))].append(read_csv(path))
@@ -131,10 +131,10 @@ def main() -> None:
     parser.add_argument("--train-steps", type=float, default=19_200,
                         help="env step (per seed) up to which training episodes are compared")
     args = parser.parse_args()
-    groups = _groups(args.results)
+    groups = load_groups(args.results)
     print(table(groups))
     print()
-    print(training_table(_groups(args.results, "metrics.csv"), args.train_steps))
+    print(training_table(load_groups(args.results, "metrics.csv"), args.train_steps))
     figures(groups, args.figures)
 
 

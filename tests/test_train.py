@@ -14,6 +14,7 @@ from toy_env import Rendezvous
 
 from seqwm_jax import checkpoint
 from seqwm_jax.config import preset
+from seqwm_jax.logger import read_csv
 from seqwm_jax.train import SEED, Trainer, train
 
 TOTAL = 2_400
@@ -118,3 +119,12 @@ def test_mismatched_checkpoint_names_the_file(cfg, trainer, full_run, tmp_path):
     template = other.init(jax.random.key(0))
     with pytest.raises(checkpoint.CheckpointError, match="checkpoints"):
         checkpoint.restore(full_run["run_dir"], template)
+
+
+def test_a_time_limited_job_stops_evaluated_and_checkpointed(cfg, trainer):
+    limited = cfg.with_(**{"train.time_limit_s": 1e-6})  # stops after its first iteration
+    result = train(limited, trainer=trainer, progress=False)
+    assert result["iterations"] == 1 and "eval/success" in result
+    rows = read_csv(os.path.join(result["run_dir"], "seed0", "eval.csv"))
+    assert [r["env_steps"] for r in rows] == [result["env_steps"]]
+    assert checkpoint.latest_step(result["run_dir"]) == result["env_steps"]

@@ -1,0 +1,55 @@
+"""experiments/results_table.py on hand-made CSVs: the numbers RESULTS.md is built from."""
+
+import csv
+import os
+
+import numpy as np
+import pytest
+
+from experiments import results_table as rt
+
+
+def _write(path, rows):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+@pytest.fixture
+def results(tmp_path):
+    for k, (s1, s2) in enumerate([(0.2, 0.8), (0.4, 1.0), (0.6, 0.9)]):
+        _write(tmp_path / "task_card" / f"seed{k}" / "eval.csv", [
+            {"env_steps": 100, "time_s": 10 + k, "eval/success": s1, "eval/return": 10 * s1},
+            {"env_steps": 200, "time_s": 20 + k, "eval/success": s2, "eval/return": 10 * s2}])
+        # two iterations with finished training episodes, one past the comparison step
+        _write(tmp_path / "task_card" / f"seed{k}" / "metrics.csv", [
+            {"env_steps": 50, "episodes": 0, "episode_success": 0.0},
+            {"env_steps": 100, "episodes": 4, "episode_success": 0.25 * k},
+            {"env_steps": 150, "episodes": 4, "episode_success": 1.0},
+            {"env_steps": 300, "episodes": 8, "episode_success": 1.0}])
+    return str(tmp_path)
+
+
+def test_mean_ci_is_the_normal_interval_over_seeds():
+    mean, ci = rt.mean_ci(np.array([1.0, 2.0, 3.0]))
+    assert mean == pytest.approx(2.0)
+    assert ci == pytest.approx(1.96 * 1.0 / np.sqrt(3))
+    assert np.isnan(rt.mean_ci(np.array([1.0]))[1])
+
+
+def test_table_reports_final_mean_and_first_step_at_target(results):
+    line = rt.table(rt.load_groups(results)).splitlines()[-1]
+    # finals 0.8, 1.0, 0.9: mean 0.90 ± 1.96*0.1/sqrt(3) = 0.11; mean success hits 0.9 at 200
+    assert line.startswith("| task_card | 3 | 200 | 21 s | 0.90 ± 0.11 |"), line
+    assert "200 steps, 21 s" in line
+
+
+def test_training_table_weights_episodes_up_to_the_step(results):
+    # seed k by step 150: (4 * 0.25k + 4 * 1.0) / 8 episodes
+    groups = rt.load_groups(results, "metrics.csv")
+    rates = [rt.training_success(r, 150)[0] for r in groups["task_card"]]
+    assert rates == pytest.approx([(k + 4) / 8 for k in range(3)])
+    assert "| task_card | 3 | 24 |" in rt.training_table(groups, 150)
+    assert "task_card" not in rt.training_table(groups, 10_000)  # no seed got that far
