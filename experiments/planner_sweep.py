@@ -1,0 +1,152 @@
+"""A trained team under planner variants: the KL early stop and lost messages (SPEC §5, §6).
+
+Loads run ``K`` of a training job (its ``config.json`` and latest checkpoint, as
+``experiments.rollout`` does) and evaluates it, with the planner's mean actions in the fixed
+agent order, once per variant of the planner config:
+
+* ``kl``: the KL threshold eta of the early stop (paper App. C.2: time saved and return lost);
+  reported with the MPPI iterations actually used per agent and control step, and the
+  median wall time of one batched evaluation control step;
+* ``drop``: the per-link probability ``exec_drop_prob`` that a predecessor's message is lost
+  at execution, with the communication cache (the predecessor's cached trajectory shifted by
+  one step) and without it (an empty slot).
+
+Every variant uses the same episodes (same reset and planner keys). Writes a JSON record and
+prints markdown tables.
+
+    python -m experiments.planner_sweep RUN_DIR [--seed-index K] [--episodes 32]
+        [--kl none 0 0.1 0.5 1 2 5] [--drop 0 0.1 0.3 0.5] [--out RUN_DIR/planner_sweep.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from experiments.rollout import team_params
+from seqwm_jax.config import PlannerConfig
+from seqwm_jax.planner import init_planner_state, plan
+from seqwm_jax.train import Trainer, load_config
+
+
+def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int):
+    """Jitted ``(params, key) -> per-episode metrics`` of one planner config.
+
+    Metrics: success (any step), return, length, and the MPPI iterations used, summed over
+    alive agent-steps (divide by ``agent_steps`` for the mean).
+    """
+    env, wm, n = trainer.eval_env, trainer.wm, trainer.spec.num_agents
+
+    def episode(params, key):
+        k_reset, k_plan = jax.random.split(key)
+        state = env.reset(jax.random.key_data(k_reset))
+
+        def step(carry, k):
+            state, planner, alive, out = carry
+            acts, planner, info = plan(wm, pcfg, params, planner, state.obs, k,
+                                       discount=trainer.discount, train=False)
+            state = env.step(state, acts)
+            out = {"return": out["return"] + alive * state.reward,
+                   "length": out["length"] + alive,
+                   "success": jnp.maximum(out["success"], alive * state.info["success"]),
+                   "iterations": out["iterations"] + alive * jnp.sum(info.iterations),
+                   "agent_steps": out["agent_steps"] + alive * n}
+            alive = alive * (1.0 - jnp.maximum(state.done, state.truncated))
+            return (state, planner, alive, out), None
+
+        zeros = {k: jnp.zeros(()) for k in ("return", "length", "success", "iterations",
+                                            "agent_steps")}
+        carry = (state, init_planner_state(wm, pcfg), jnp.ones(()), zeros)
+        keys = jax.random.split(k_plan, trainer.spec.episode_length)
+        (_, _, _, out), _ = jax.lax.scan(step, carry, keys)
+        return out
+
+    return jax.jit(lambda params, key: jax.vmap(episode, in_axes=(None, 0))(
+        params, jax.random.split(key, episodes)))
+
+
+def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
+                     episodes: int, reps: int) -> dict:
+    """Success/return/iterations of one variant, and the median wall time per control step."""
+    pcfg = dataclasses.replace(trainer.cfg.planner, **over)
+    fn = make_evaluation(trainer, pcfg, episodes)
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(params, key))  # compiles
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(params, key))
+        times.append(time.perf_counter() - start)
+    steps = trainer.spec.episode_length
+    return {**over, "success": float(out["success"].mean()),
+            "return": float(out["return"].mean()), "length": float(out["length"].mean()),
+            "iterations_per_agent_step": float(out["iterations"].sum() /
+                                               out["agent_steps"].sum()),
+            "ms_per_control_step": 1e3 * statistics.median(times) / steps if times else None,
+            "first_call_s": first}
+
+
+def markdown(rows: list[dict], cols: list[str]) -> str:
+    fmt = lambda v: "–" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
+    lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r.get(c)) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--seed-index", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=32)
+    parser.add_argument("--kl", nargs="*", default=["none", "0", "0.1", "0.5", "1", "2", "5"],
+                        help="KL thresholds eta ('none' = all K iterations)")
+    parser.add_argument("--drop", type=float, nargs="*", default=[0.0, 0.1, 0.3, 0.5],
+                        help="exec_drop_prob values, each with and without the cache")
+    parser.add_argument("--reps", type=int, default=3, help="timed repeats per variant")
+    parser.add_argument("--out", help="JSON path (default RUN_DIR/planner_sweep.json)")
+    args = parser.parse_args(argv)
+
+    cfg = load_config(args.run_dir)
+    trainer = Trainer(cfg)
+    params, env_steps = team_params(trainer, args.run_dir, args.seed_index, False)
+    key = jax.random.key(12345)
+    record = {"run_dir": args.run_dir, "task": cfg.task, "seed_index": args.seed_index,
+              "env_steps": env_steps, "episodes": args.episodes,
+              "device": jax.devices()[0].device_kind, "kl": [], "drop": []}
+    out = args.out or os.path.join(args.run_dir, "planner_sweep.json")
+
+    def save(section: str, row: dict) -> None:
+        record[section].append(row)
+        with open(out, "w") as f:  # after every row: a run cut short keeps what it measured
+            json.dump(record, f, indent=1)
+        print(section, row, flush=True)
+
+    for k in args.kl:
+        save("kl", evaluate_variant(trainer, params,
+                                    {"kl_threshold": None if k == "none" else float(k)},
+                                    key, args.episodes, args.reps))
+    for p in args.drop:
+        for cache in (True, False):
+            save("drop", evaluate_variant(trainer, params,
+                                          {"exec_drop_prob": p, "use_cache": cache},
+                                          key, args.episodes, 0))
+    print(f"\n{cfg.task}, run {args.seed_index}, {env_steps} env steps, {args.episodes} "
+          f"episodes, {record['device']}\n")
+    print(markdown(record["kl"], ["kl_threshold", "iterations_per_agent_step",
+                                  "ms_per_control_step", "success", "return"]))
+    print()
+    print(markdown(record["drop"], ["exec_drop_prob", "use_cache", "success", "return"]))
+
+
+if __name__ == "__main__":
+    main()
