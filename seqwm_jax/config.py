@@ -311,21 +311,25 @@ def replace(obj: Any, **overrides: Any) -> Any:
 
     Nested fields take dotted names: ``replace(cfg, **{"planner.iterations": 2})``.
     """
+    return _replace(obj, overrides, "")
+
+
+def _replace(obj: Any, overrides: dict[str, Any], path: str) -> Any:
+    """:func:`replace` of the config at dotted ``path`` (for the error message)."""
     direct: dict[str, Any] = {}
     nested: dict[str, dict[str, Any]] = {}
     valid = {f.name for f in dataclasses.fields(obj)}
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
         if head not in valid:
-            raise ValueError(
-                f"unknown option {key!r} for {type(obj).__name__}; valid: {sorted(valid)}"
-            )
+            raise ValueError(f"unknown option {path + key!r} for {type(obj).__name__}; "
+                             f"valid: {sorted(valid)}")
         if rest:
             nested.setdefault(head, {})[rest] = value
         else:
             direct[head] = value
     for head, sub in nested.items():
-        direct[head] = replace(direct.get(head, getattr(obj, head)), **sub)
+        direct[head] = _replace(direct.get(head, getattr(obj, head)), sub, f"{path}{head}.")
     return dataclasses.replace(obj, **direct)
 
 
