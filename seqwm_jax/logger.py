@@ -82,7 +82,9 @@ class Logger:
         self.start = time.time()
         self.label = label or os.path.basename(os.path.dirname(run_dir))
 
-    def log(self, env_steps: int, scalars: dict[str, float]) -> None:
+    def log(self, env_steps: int, scalars: dict[str, float],
+            bar_eval: dict[str, float] | None = None) -> None:
+        """Writes one row; the bar shows ``bar_eval`` (e.g. a mean over seeds) if given."""
         row = {"env_steps": env_steps, "time_s": time.time() - self.start, **scalars}
         self.metrics.write(row)
         for key, value in scalars.items():
@@ -97,9 +99,10 @@ class Logger:
                        f"{self.last_eval.get('eval/return', float('nan')):.1f}, "
                        f"{scalars.get('steps_per_s', 0.0):.0f} steps/s")
         self.bar.update(env_steps - self.bar.n)
+        shown = bar_eval or self.last_eval
         self.bar.set_postfix({
-            "success": f"{self.last_eval.get('eval/success', float('nan')):.2f}",
-            "return": f"{self.last_eval.get('eval/return', float('nan')):.1f}",
+            "success": f"{shown.get('eval/success', float('nan')):.2f}",
+            "return": f"{shown.get('eval/return', float('nan')):.1f}",
             "sps": f"{scalars.get('steps_per_s', 0.0):.0f}",
         })
 

@@ -341,6 +341,10 @@ def _per_seed(metrics: dict[str, jax.Array], num_seeds: int) -> list[dict[str, f
     return [{k: float(v[s]) for k, v in host.items()} for s in range(num_seeds)]
 
 
+def _seed_mean(evals: list[dict[str, float]]) -> dict[str, float]:
+    return {k: sum(e[k] for e in evals) / len(evals) for k in evals[0]}
+
+
 def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
           stop_after_iterations: int | None = None,
           make_env: EnvFactory | None = None,
@@ -396,7 +400,7 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
             rows = [dict(r, **e) for r, e in zip(rows, evals, strict=True)]
             next_eval += tc.eval_every
         for logger, row in zip(loggers, rows, strict=True):
-            logger.log(env_steps, dict(row, **shared))
+            logger.log(env_steps, dict(row, **shared), bar_eval=_seed_mean(evals))
         stop = timed_out or (stop_after_iterations is not None and it >= stop_after_iterations)
         if env_steps >= next_ckpt or done or stop:
             checkpoint.save(run_dir, env_steps, ts, {"env_steps": env_steps, "iteration": it})
@@ -405,8 +409,7 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
             break
     for logger in loggers:
         logger.close()
-    mean = {k: sum(e[k] for e in evals) / len(evals) for k in evals[0]}
-    return {"run_dir": run_dir, "env_steps": env_steps, "iterations": it, **mean,
+    return {"run_dir": run_dir, "env_steps": env_steps, "iterations": it, **_seed_mean(evals),
             "seeds": evals, "state": ts}
 
 
