@@ -98,13 +98,14 @@ class Logger:
                        f"{self.last_eval.get('eval/success', float('nan')):.2f}, return "
                        f"{self.last_eval.get('eval/return', float('nan')):.1f}, "
                        f"{scalars.get('steps_per_s', 0.0):.0f} steps/s")
-        self.bar.update(env_steps - self.bar.n)
         shown = bar_eval or self.last_eval
-        self.bar.set_postfix({
+        # No forced refresh: update() redraws at most every mininterval (30 s into a log file).
+        self.bar.set_postfix(refresh=False, ordered_dict={
             "success": f"{shown.get('eval/success', float('nan')):.2f}",
             "return": f"{shown.get('eval/return', float('nan')):.1f}",
             "sps": f"{scalars.get('steps_per_s', 0.0):.0f}",
         })
+        self.bar.update(env_steps - self.bar.n)
 
     def close(self) -> None:
         self.bar.close()
