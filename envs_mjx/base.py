@@ -170,25 +170,38 @@ class MultiAgentEnv:
         names = [f"robot{i}" for i in range(self.num_agents)]
         self.robots: RobotModel = make_robot(cfg.robot, names)
         self.action_size = self.robots.command_size
+        self._build_model()
+
+    def _build_model(self) -> None:
+        """Timing, the compiled MuJoCo/MJX models, static look-ups and ``obs_size``: the part of
+        construction every task family shares (after agents and actions are known)."""
+        cfg = self.config
         self.dt = cfg.ctrl_dt
         self.n_substeps = cfg.n_substeps
         if cfg.episode_length is not None:
             self.episode_length = int(cfg.episode_length)
         else:
             self.episode_length = int(round(self._episode_seconds() / cfg.ctrl_dt))
-
         self._pairs: list[Pair] = []
         spec = self._build_spec()
         self._configure_options(spec)
-        self.mj_model = spec.compile()
+        self.mj_model = self._finalize_model(spec.compile())
         self.mjx_model = mjx.put_model(self.mj_model)
         self.sys = self.mjx_model
-        self.robots.bind(self.mj_model)
-        self._bind_contacts()
-        self._bind(self.mj_model)
+        self._bind_model(self.mj_model)
         self._data0 = mjx.make_data(self.mj_model)
         key = jax.random.PRNGKey(0)
         self.obs_size = int(jax.eval_shape(self.reset, key).obs.shape[-1])
+
+    def _finalize_model(self, m: mujoco.MjModel) -> mujoco.MjModel:
+        """Hook: edits of the compiled model that MjSpec cannot express (default: none)."""
+        return m
+
+    def _bind_model(self, m: mujoco.MjModel) -> None:
+        """Static look-ups in the compiled model: robots, contact classes, then the task's."""
+        self.robots.bind(m)
+        self._bind_contacts()
+        self._bind(m)
 
     def _set_config(self, config: EnvConfig | None) -> None:
         """Stores the task config (default: ``config_cls()``), checking its type and that

@@ -183,28 +183,16 @@ class HandsEnv(MultiAgentEnv):
     config: HandsConfig
 
     def __init__(self, config: HandsConfig | None = None):
-        # Mirrors MultiAgentEnv.__init__ without the quadruped robot model: the hands are
-        # added by the scene builder and actuated by `_apply_action`.
+        # MultiAgentEnv.__init__ without the quadruped robot model: the hands are added by
+        # the scene builder and actuated by `_apply_action`.
         self._set_config(config)
-        cfg = self.config
         self.num_agents = 2
         self.floating = self.placements[0].floating
         self.action_size = assets.NUM_ACTUATORS + (6 if self.floating else 0)
-        self.dt = cfg.ctrl_dt
-        self.n_substeps = cfg.n_substeps
-        if cfg.episode_length is not None:
-            self.episode_length = int(cfg.episode_length)
-        else:
-            self.episode_length = int(round(self._episode_seconds() / cfg.ctrl_dt))
-        self._pairs = []
-        spec = self._build_spec()
-        self._configure_options(spec)
-        self.mj_model = self._finalize_model(spec.compile())
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self.sys = self.mjx_model
-        self._bind(self.mj_model)
-        self._data0 = mjx.make_data(self.mj_model)
-        self.obs_size = int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+        self._build_model()
+
+    def _bind_model(self, m: mujoco.MjModel) -> None:
+        self._bind(m)  # no quadruped robots, no robot contact classes
 
     # ------------------------------------------------------------------ task hooks
     def _add_objects(self, spec: mujoco.MjSpec) -> None:
