@@ -335,10 +335,9 @@ def seed_dirs(run_dir: str, num_seeds: int) -> list[str]:
     return paths
 
 
-def _per_seed(metrics: dict[str, jax.Array], num_seeds: int) -> list[dict[str, float]]:
-    """(S,)-shaped device metrics -> one dict of floats per seed (a single host transfer)."""
-    host = jax.device_get(metrics)
-    return [{k: float(v[s]) for k, v in host.items()} for s in range(num_seeds)]
+def _per_seed(metrics: dict[str, Any], num_seeds: int) -> list[dict[str, float]]:
+    """(S,)-shaped metrics (fetched to the host) -> one dict of floats per seed."""
+    return [{k: float(v[s]) for k, v in metrics.items()} for s in range(num_seeds)]
 
 
 def _seed_mean(evals: list[dict[str, float]]) -> dict[str, float]:
@@ -387,15 +386,18 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
     while env_steps < tc.total_env_steps:
         phase = trainer.phase(env_steps, it)
         ts, metrics = trainer.iteration(ts, jnp.int32(phase))
+        # One host transfer per iteration: the metrics and both counters together.
+        metrics, steps, iters = jax.device_get((metrics, ts.env_steps, ts.iteration))
         rows = _per_seed(metrics, tc.num_seeds)
-        env_steps, it = int(ts.env_steps[0]), int(ts.iteration[0])
+        env_steps, it = int(steps[0]), int(iters[0])
         shared = {"steps_per_s": (env_steps - start_steps) / max(time.time() - start, 1e-9),
                   "phase": phase}
         done = env_steps >= tc.total_env_steps
         timed_out = tc.time_limit_s is not None and time.time() - start > tc.time_limit_s
         if env_steps >= next_eval or done or timed_out:  # a time-limited job ends evaluated
             k_eval = jax.random.fold_in(jax.random.key(cfg.seed + 1), it)
-            evals = _per_seed(trainer.evaluate(ts.agent.params, trainer.seed_keys(k_eval)),
+            evals = _per_seed(jax.device_get(trainer.evaluate(ts.agent.params,
+                                                              trainer.seed_keys(k_eval))),
                               tc.num_seeds)
             rows = [dict(r, **e) for r, e in zip(rows, evals, strict=True)]
             next_eval += tc.eval_every
