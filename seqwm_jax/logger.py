@@ -40,6 +40,14 @@ def read_csv(path: str) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
 
 
+def _last_time_s(metrics_csv: str) -> float:
+    """The ``time_s`` of the last row of an existing ``metrics.csv`` (0 if none)."""
+    if not os.path.exists(metrics_csv) or os.path.getsize(metrics_csv) == 0:
+        return 0.0
+    rows = read_csv(metrics_csv)
+    return rows[-1].get("time_s", 0.0) if rows else 0.0
+
+
 def plot_learning_curve(eval_csv: str, out_png: str, title: str = "") -> None:
     """Success rate and return vs env steps from ``eval.csv``."""
     import matplotlib
@@ -79,7 +87,9 @@ class Logger:
                         disable=not progress, smoothing=0.1,
                         mininterval=0.1 if sys.stderr.isatty() else 30.0)
         self.last_eval: dict[str, float] = {}
-        self.start = time.time()
+        # A resumed run continues its clock, so time_s is the job's training wall-clock summed
+        # over every call that ran it (the time between calls is not counted).
+        self.start = time.time() - _last_time_s(self.metrics.path)
         self.label = label or os.path.basename(os.path.dirname(run_dir))
 
     def log(self, env_steps: int, scalars: dict[str, float],

@@ -86,7 +86,10 @@ def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
     assert meta["iteration"] == 12
     same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), restored, stopped["state"])
     assert all(jax.tree.leaves(same)), "the checkpoint does not hold the full state"
+    clock_at_stop = read_csv(os.path.join(run_dir, "seed0", "metrics.csv"))[-1]["time_s"]
     resumed = train(short, resume=run_dir, trainer=trainer, progress=False)
+    times = [r["time_s"] for r in read_csv(os.path.join(run_dir, "seed0", "metrics.csv"))]
+    assert times == sorted(times) and times[12] > clock_at_stop, "the clock restarted on resume"
     uninterrupted = train(short, trainer=trainer, progress=False)
     a, b = resumed["state"], uninterrupted["state"]
     assert int(a.env_steps[0]) == int(b.env_steps[0]) == 1_200
