@@ -101,7 +101,7 @@ def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, di
     if step is None:
         raise CheckpointError(f"no checkpoint found under {os.path.join(run_dir, 'checkpoints')}")
     mgr = _manager(run_dir)
-    path = os.path.join(run_dir, "checkpoints", str(step))
+    path = os.path.abspath(os.path.join(run_dir, "checkpoints", str(step)))  # orbax: absolute
     try:
         stored = ocp.StandardCheckpointer().metadata(os.path.join(path, "state")).item_metadata
         stored = stored.tree if hasattr(stored, "tree") else stored
