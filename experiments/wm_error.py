@@ -18,6 +18,7 @@ sees it; ``cen`` trains (the update supports it) although the planner does not p
 
     python -m experiments.wm_error --task gate --preset smoke --modes seq cen dec \\
         [--random-steps 50000] [--updates 2500] [--eval-horizon 8] [--out PATH.json]
+    python -m experiments.wm_error --summarize experiments/results/wm_error/*.json
 """
 
 from __future__ import annotations
@@ -127,6 +128,20 @@ def markdown(rows: list[dict], key: str) -> str:
     return "\n".join(lines)
 
 
+def summary(records: dict[str, dict]) -> str:
+    """One row per file and mode: reward errors of both positions at the first and last
+    horizon step, and the second position's dynamics error over the first's."""
+    lines = ["| run | mode | reward err, pos 0: h=1 / last | pos 1: h=1 / last | "
+             "dynamics pos 1 / pos 0: h=1 / last |", "| --- | --- | --- | --- | --- |"]
+    for name, rec in records.items():
+        for r in rec["rows"]:
+            rew, dyn = np.asarray(r["reward"]), np.asarray(r["dynamics"])
+            ratio = dyn[1] / dyn[0]
+            lines.append(f"| {name} | {r['mode']} | {rew[0, 0]:.3f} / {rew[0, -1]:.3f} | "
+                         f"{rew[1, 0]:.3f} / {rew[1, -1]:.3f} | {ratio[0]:.2f} / {ratio[-1]:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="gate")
@@ -140,7 +155,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-batches", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--summarize", nargs="+", metavar="JSON",
+                        help="print the compact table of earlier records instead of running")
     args = parser.parse_args(argv)
+    if args.summarize:
+        records = {}
+        for path in args.summarize:
+            with open(path) as f:
+                records[os.path.splitext(os.path.basename(path))[0]] = json.load(f)
+        print(summary(records))
+        return
 
     base = preset(args.preset, task=args.task).with_(**{
         "train.buffer_size": args.random_steps + args.test_steps, "train.num_seeds": 1})
