@@ -29,9 +29,10 @@ def test_the_second_agent_sees_the_first_agents_actions_only_through_seq(mode):
     cfg = preset("smoke").with_(**{"model.message_mode": mode})
     wm, agent = make_agent(cfg, SPEC, jax.random.key(0))
     key, order = jax.random.key(1), jnp.arange(2)
-    base = prediction_errors(wm, cfg.update, agent.params, _batch(key), order, key)
-    moved = prediction_errors(wm, cfg.update, agent.params,
-                              _batch(key, first_agent_actions=-0.9), order, key)
+    errors = jax.jit(prediction_errors, static_argnums=(0, 1))  # one compile for both calls
+    base = errors(wm, cfg.update, agent.params, _batch(key), order, key)
+    moved = errors(wm, cfg.update, agent.params, _batch(key, first_agent_actions=-0.9),
+                   order, key)
     assert base["reward"].shape == base["dynamics"].shape == (2, H)
     # Position 0 rolls out with its own (changed) actions in every mode. (Dynamics only: the
     # reward head starts zero-initialised, so a fresh model's reward error is just |r|.)
