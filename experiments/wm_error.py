@@ -35,9 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from seqwm_jax import message, replay
-from seqwm_jax.agent import build_messages, make_agent, rollout, update, visible_slots
+from seqwm_jax.agent import build_messages, make_agent, rollout, visible_slots
 from seqwm_jax.config import preset
-from seqwm_jax.train import SEED, Trainer
+from seqwm_jax.train import SEED, Trainer, replay_updates
 from seqwm_jax.types import Batch
 from seqwm_jax.world_model import WorldModel, agent_params
 
@@ -75,35 +75,21 @@ def prediction_errors(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Arr
     return jax.vmap(agent_errors)(order)  # row k: the agent at position k
 
 
-def make_updates(wm: WorldModel, cfg, window: int, count: int):
-    """Jitted ``(agent, buffer, key) -> (agent, mean metrics)``: ``count`` sequential updates
-    (the trainer's update, actor and critic included) on fresh replay batches."""
-    @jax.jit
-    def updates(agent, buffer, key):
-        def one(agent, k):
-            k_sample, k_update = jax.random.split(k)
-            batch = replay.sample(buffer, k_sample, cfg.update.batch_size, window)
-            return update(wm, cfg.update, agent, batch, k_update)
-
-        agent, metrics = jax.lax.scan(one, agent, jax.random.split(key, count))
-        return agent, jax.tree.map(jnp.mean, metrics)
-
-    return updates
-
-
 def train_and_measure(cfg, spec, train_buffer, test_buffer, updates: int, eval_horizon: int,
                       eval_batches: int, key: jax.Array) -> dict:
     """Trains one mode's agents on ``train_buffer`` and measures them on ``test_buffer``."""
     k_init, k_train, k_eval = jax.random.split(key, 3)
     wm, agent = make_agent(cfg, spec, k_init)
-    chunk = 100
-    step = make_updates(wm, cfg, cfg.update.horizon + cfg.update.n_step - 1, chunk)
-    losses = []
+    chunk, window = 100, cfg.update.horizon + cfg.update.n_step - 1
+    step = jax.jit(lambda agent, buffer, k: replay_updates(wm, cfg.update, agent, buffer, k,
+                                                           chunk, window))
+    chunks = -(-updates // chunk)
     start = time.perf_counter()
-    for k in jax.random.split(k_train, -(-updates // chunk)):
+    for k in jax.random.split(k_train, chunks):
         agent, metrics = step(agent, train_buffer, k)
-        losses.append({n: float(v) for n, v in metrics.items() if n.endswith("_loss")})
+    jax.block_until_ready(agent)
     train_s = time.perf_counter() - start
+    final_losses = {n: float(v) for n, v in metrics.items() if n.endswith("_loss")}
     order = jnp.arange(spec.num_agents)
 
     @jax.jit
@@ -114,8 +100,8 @@ def train_and_measure(cfg, spec, train_buffer, test_buffer, updates: int, eval_h
     errs = [measure(agent.params, test_buffer, k)
             for k in jax.random.split(k_eval, eval_batches)]
     mean = jax.tree.map(lambda *xs: np.mean(np.stack(xs), axis=0).tolist(), *errs)
-    return {"mode": cfg.model.message_mode, "updates": len(losses) * chunk,
-            "train_s": train_s, "final_losses": losses[-1], **mean}
+    return {"mode": cfg.model.message_mode, "updates": chunks * chunk,
+            "train_s": train_s, "final_losses": final_losses, **mean}
 
 
 def markdown(rows: list[dict], key: str) -> str:

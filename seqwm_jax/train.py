@@ -32,7 +32,13 @@ from flax import struct
 import envs_mjx
 from seqwm_jax import checkpoint, replay, sharding
 from seqwm_jax.agent import AgentState, make_agent, update
-from seqwm_jax.config import Config, discount_from_episode_length, env_overrides, preset
+from seqwm_jax.config import (
+    Config,
+    UpdateConfig,
+    discount_from_episode_length,
+    env_overrides,
+    preset,
+)
 from seqwm_jax.planner import PlannerState, init_planner_state, plan, reset_planner_state
 from seqwm_jax.world_model import EnvSpec, WorldModel
 
@@ -70,6 +76,24 @@ class TrainState:
     key: jax.Array  # raw uint32 key data, so checkpoints hold plain arrays
     env_steps: jax.Array  # () team transitions collected, summed over envs
     iteration: jax.Array  # ()
+
+
+def replay_updates(wm: WorldModel, ucfg: UpdateConfig, agent: AgentState,
+                   buffer: replay.ReplayBuffer, key: jax.Array, count: int, window: int,
+                   constrain: Callable[[Any], Any] | None = None
+                   ) -> tuple[AgentState, dict[str, jax.Array]]:
+    """``count`` sequential updates (``lax.scan``), each on a fresh batch of ``window``-step
+    sub-trajectories from ``buffer``; returns the agent and the metrics' means.
+    ``constrain`` maps each sampled batch (e.g. onto a sharding) before its update."""
+    def one(agent, k):
+        k_sample, k_update = jax.random.split(k)
+        batch = replay.sample(buffer, k_sample, ucfg.batch_size, window)
+        if constrain is not None:
+            batch = constrain(batch)
+        return update(wm, ucfg, agent, batch, k_update)
+
+    agent, metrics = jax.lax.scan(one, agent, jax.random.split(key, count))
+    return agent, jax.tree.map(jnp.mean, metrics)
 
 
 class Trainer:
@@ -221,17 +245,14 @@ class Trainer:
     # ---------------------------------------------------------------- updates
     def _updates(self, agent: AgentState, buffer: replay.ReplayBuffer,
                  key: jax.Array) -> tuple[AgentState, dict[str, jax.Array]]:
-        """``num_updates`` sequential updates on fresh batches (``lax.scan``); mean metrics."""
-        def one(agent, k):
-            k_sample, k_update = jax.random.split(k)
-            batch = replay.sample(buffer, k_sample, self.cfg.update.batch_size, self.window)
-            # Split the batch over devices: XLA then averages the gradients across them.
-            batch = jax.lax.with_sharding_constraint(
+        """``num_updates`` :func:`replay_updates`, each batch split over the devices (XLA
+        then averages the gradients across them)."""
+        def split_over_devices(batch):
+            return jax.lax.with_sharding_constraint(
                 batch, sharding.tree_shardings(batch, self.mesh, 1))
-            return update(self.wm, self.cfg.update, agent, batch, k_update)
 
-        agent, metrics = jax.lax.scan(one, agent, jax.random.split(key, self.num_updates))
-        return agent, jax.tree.map(jnp.mean, metrics)
+        return replay_updates(self.wm, self.cfg.update, agent, buffer, key, self.num_updates,
+                              self.window, constrain=split_over_devices)
 
     def _iteration(self, ts: TrainState, phase: jax.Array) -> tuple[TrainState, dict]:
         """One run's iteration: collect (unless pretraining), insert, update (unless seeding)."""

@@ -17,7 +17,7 @@ from seqwm_jax.config import preset
 from seqwm_jax.logger import read_csv
 from seqwm_jax.train import SEED, Trainer, train
 
-TOTAL = 2_400
+TOTAL = 3_200  # both seeds are at 1.0 by 3,200 steps; 2,400 sits on the edge (0.25-1.0 by jax version)
 
 
 @pytest.fixture(scope="module")
