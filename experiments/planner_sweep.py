@@ -9,13 +9,16 @@ agent order, once per variant of the planner config:
   median wall time of one batched evaluation control step;
 * ``drop``: the per-link probability ``exec_drop_prob`` that a predecessor's message is lost
   at execution, with the communication cache (the predecessor's cached trajectory shifted by
-  one step) and without it (an empty slot).
+  one step) and without it (an empty slot); ``--drop 1`` without the cache plans with no
+  messages at all (DecWM's input at test time, with the SeqWM-trained models);
+* ``order``: the fixed agent order against the reversed one (who gives way to whom).
 
 Every variant uses the same episodes (same reset and planner keys). Writes a JSON record and
 prints markdown tables.
 
     python -m experiments.planner_sweep RUN_DIR [--seed-index K] [--episodes 32]
-        [--kl none 0 0.1 0.5 1 2 5] [--drop 0 0.1 0.3 0.5] [--out RUN_DIR/planner_sweep.json]
+        [--kl none 0 0.1 0.5 1 2 5] [--drop 0 0.1 0.3 0.5] [--order fixed reversed]
+        [--out RUN_DIR/planner_sweep.json]
 """
 
 from __future__ import annotations
@@ -38,8 +41,10 @@ from seqwm_jax.planner import init_planner_state, plan
 from seqwm_jax.train import Trainer, load_config
 
 
-def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int):
-    """Jitted ``(params, key) -> per-episode metrics`` of one planner config.
+def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
+                    order: Sequence[int] | None = None):
+    """Jitted ``(params, key) -> per-episode metrics`` of one planner config, the agents
+    planning in ``order`` (default: by index).
 
     Metrics: success (any step), return, length, and the MPPI iterations used, summed over
     alive agent-steps (divide by ``agent_steps`` for the mean).
@@ -53,7 +58,8 @@ def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int):
         def step(carry, k):
             state, planner, alive, out = carry
             acts, planner, info = plan(wm, pcfg, params, planner, state.obs, k,
-                                       discount=trainer.discount, train=False)
+                                       discount=trainer.discount, train=False,
+                                       order=None if order is None else jnp.asarray(order))
             state = env.step(state, acts)
             out = {"return": out["return"] + alive * state.reward,
                    "length": out["length"] + alive,
@@ -75,10 +81,11 @@ def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int):
 
 
 def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
-                     episodes: int, reps: int) -> dict:
-    """Success/return/iterations of one variant, and the median wall time per control step."""
+                     episodes: int, reps: int, order: Sequence[int] | None = None) -> dict:
+    """Success/return/iterations of one variant (``over``: PlannerConfig fields), and the
+    median wall time per control step."""
     pcfg = dataclasses.replace(trainer.cfg.planner, **over)
-    fn = make_evaluation(trainer, pcfg, episodes)
+    fn = make_evaluation(trainer, pcfg, episodes, order)
     start = time.perf_counter()
     out = jax.block_until_ready(fn(params, key))  # compiles
     first = time.perf_counter() - start
@@ -112,6 +119,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="KL thresholds eta ('none' = all K iterations)")
     parser.add_argument("--drop", type=float, nargs="*", default=[0.0, 0.1, 0.3, 0.5],
                         help="exec_drop_prob values, each with and without the cache")
+    parser.add_argument("--order", nargs="*", default=["fixed", "reversed"],
+                        choices=["fixed", "reversed"], help="agent orders to compare")
     parser.add_argument("--reps", type=int, default=3, help="timed repeats per variant")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/planner_sweep.json)")
     args = parser.parse_args(argv)
@@ -122,7 +131,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     key = jax.random.key(12345)
     record = {"run_dir": args.run_dir, "task": cfg.task, "seed_index": args.seed_index,
               "env_steps": env_steps, "episodes": args.episodes,
-              "device": jax.devices()[0].device_kind, "kl": [], "drop": []}
+              "device": jax.devices()[0].device_kind, "kl": [], "drop": [], "order": []}
     out = args.out or os.path.join(args.run_dir, "planner_sweep.json")
 
     def save(section: str, row: dict) -> None:
@@ -140,12 +149,19 @@ def main(argv: Sequence[str] | None = None) -> None:
             save("drop", evaluate_variant(trainer, params,
                                           {"exec_drop_prob": p, "use_cache": cache},
                                           key, args.episodes, 0))
+    n = trainer.spec.num_agents
+    for name in args.order:
+        order = list(range(n)) if name == "fixed" else list(range(n))[::-1]
+        save("order", {"order": name, **evaluate_variant(trainer, params, {}, key,
+                                                         args.episodes, 0, order)})
     print(f"\n{cfg.task}, run {args.seed_index}, {env_steps} env steps, {args.episodes} "
           f"episodes, {record['device']}\n")
     print(markdown(record["kl"], ["kl_threshold", "iterations_per_agent_step",
                                   "ms_per_control_step", "success", "return"]))
     print()
     print(markdown(record["drop"], ["exec_drop_prob", "use_cache", "success", "return"]))
+    print()
+    print(markdown(record["order"], ["order", "success", "return", "length"]))
 
 
 if __name__ == "__main__":

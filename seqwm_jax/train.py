@@ -53,12 +53,52 @@ def _make_task_env(cfg: Config) -> EnvFactory:
 
 @struct.dataclass
 class EpisodeStats:
-    """Running per-env episode accumulators and totals over finished training episodes."""
+    """Per-episode sums over the training episodes, kept on the device between logs.
 
-    ret: jax.Array  # (E,) return of the running episode
-    finished: jax.Array  # () episodes finished since the last log
-    return_sum: jax.Array  # () sum of their returns
-    success_sum: jax.Array  # () sum of their success flags
+    A sum is kept of the reward (``return``) and of every per-step metric the env reports
+    (its scaled reward terms and counters, e.g. Gate's ``progress`` or ``wall_contacts``), so
+    the log shows which terms make up the return.
+
+    running:  ``{name: (E,)}`` sums over each env's running episode.
+    finished: ``()`` episodes finished since the last log.
+    totals:   ``{name: ()}`` the finished episodes' sums added up, plus ``success`` (the
+              success flag at the episode's end).
+    """
+
+    running: dict[str, jax.Array]
+    finished: jax.Array
+    totals: dict[str, jax.Array]
+
+    @classmethod
+    def zeros(cls, names: Sequence[str], num_envs: int) -> EpisodeStats:
+        zero = jnp.zeros((), jnp.float32)
+        names = ("return", *names)
+        return cls({k: jnp.zeros(num_envs) for k in names}, zero,
+                   {k: zero for k in (*names, "success")})
+
+    def add(self, values: dict[str, jax.Array], end: jax.Array,
+            success: jax.Array) -> EpisodeStats:
+        """One step of every env: ``values`` ``{name: (E,)}``, ``end`` and ``success`` (E,)."""
+        running = {k: v + values[k] for k, v in self.running.items()}
+        totals = {k: self.totals[k] + jnp.sum(v * end) for k, v in running.items()}
+        totals["success"] = self.totals["success"] + jnp.sum(success * end)
+        running = {k: jnp.where(end > 0, 0.0, v) for k, v in running.items()}
+        return EpisodeStats(running, self.finished + end.sum(), totals)
+
+    def means(self) -> dict[str, jax.Array]:
+        """Per finished episode: ``episode_return``, ``episode_success`` and, per env metric,
+        ``episode_terms/<name>``; plus the count ``episodes``."""
+        count = jnp.maximum(self.finished, 1.0)
+        out = {"episodes": self.finished}
+        for k, v in self.totals.items():
+            key = f"episode_{k}" if k in ("return", "success") else f"episode_terms/{k}"
+            out[key] = v / count
+        return out
+
+    def cleared(self) -> EpisodeStats:
+        """Running episodes kept, the totals of finished ones reset (after a log)."""
+        return EpisodeStats(self.running, jnp.zeros_like(self.finished),
+                            jax.tree.map(jnp.zeros_like, self.totals))
 
 
 @struct.dataclass
@@ -179,8 +219,7 @@ class Trainer:
         env = jax.vmap(self.env.reset)(env_keys)
         buffer = replay.init(self.rows, tc.num_envs, spec.num_agents, spec.obs_size,
                              spec.action_size)
-        zero = jnp.zeros((), jnp.float32)
-        stats = EpisodeStats(jnp.zeros(tc.num_envs), zero, zero, zero)
+        stats = EpisodeStats.zeros(sorted(env.metrics), tc.num_envs)
         ts = TrainState(agent, planner, env, buffer, stats, jax.random.key_data(k_run),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
         # The iteration donates its input: no two leaves may alias one device buffer.
@@ -224,13 +263,8 @@ class Trainer:
             end = jnp.maximum(nxt.done, nxt.truncated)
             # A new episode starts from a fresh planner (no stale warm start or caches).
             planner = reset_planner_state(planner, end > 0)
-            ret = stats.ret + nxt.reward
-            stats = EpisodeStats(
-                ret=jnp.where(end > 0, 0.0, ret),
-                finished=stats.finished + end.sum(),
-                return_sum=stats.return_sum + jnp.sum(ret * end),
-                success_sum=stats.success_sum + jnp.sum(nxt.info["success"] * end),
-            )
+            stats = stats.add(dict(nxt.metrics, **{"return": nxt.reward}), end,
+                              nxt.info["success"])
             tr = replay.Transitions(obs=env.obs, action=actions, reward=nxt.reward,
                                     terminated=nxt.done, end=end,
                                     next_obs=nxt.info["final_obs"])
@@ -268,18 +302,16 @@ class Trainer:
         agent, metrics = jax.lax.cond(
             phase == SEED, lambda a: (a, zeros),
             lambda a: self._updates(a, ts.buffer, k_update), ts.agent)
-        stats = ts.stats
-        metrics = dict(metrics, episodes=stats.finished,
-                       episode_return=stats.return_sum / jnp.maximum(stats.finished, 1.0),
-                       episode_success=stats.success_sum / jnp.maximum(stats.finished, 1.0))
-        zero = jnp.zeros((), jnp.float32)
+        metrics = dict(metrics, **ts.stats.means())
         ts = ts.replace(agent=agent, key=jax.random.key_data(key), iteration=ts.iteration + 1,
-                        stats=EpisodeStats(stats.ret, zero, zero, zero))
+                        stats=ts.stats.cleared())
         return ts, metrics
 
     # ------------------------------------------------------------- evaluation
     def _evaluate(self, params: Any, key: jax.Array) -> dict[str, jax.Array]:
-        """Planner-mean-action episodes in fixed agent order: success rate, return, length."""
+        """Planner-mean-action episodes in fixed agent order: success rate, return, length,
+        and the per-episode sum of every env metric (``eval/terms/<name>``), means over the
+        ``eval_episodes`` episodes."""
         n_eval, env = self.cfg.train.eval_episodes, self.eval_env
         k_reset, k_plan = jax.random.split(key)
         state = jax.vmap(env.reset)(jax.random.key_data(jax.random.split(k_reset, n_eval)))
@@ -287,24 +319,26 @@ class Trainer:
                                init_planner_state(self.wm, self.cfg.planner))
 
         def step(carry, k):
-            state, planner, alive, ret, length, success = carry
+            state, planner, alive, sums, success = carry
             acts, planner, _ = jax.vmap(
                 lambda s, o, kk: plan(self.wm, self.cfg.planner, params, s, o, kk,
                                       discount=self.discount, train=False)
             )(planner, state.obs, jax.random.split(k, n_eval))
             state = jax.vmap(env.step)(state, acts)
-            ret = ret + alive * state.reward
-            length = length + alive
+            values = dict(state.metrics, **{"return": state.reward, "length": jnp.ones(n_eval)})
+            sums = {k: v + alive * values[k] for k, v in sums.items()}
             success = jnp.maximum(success, alive * state.info["success"])
             alive = alive * (1.0 - jnp.maximum(state.done, state.truncated))
-            return (state, planner, alive, ret, length, success), None
+            return (state, planner, alive, sums, success), None
 
-        ones, zeros = jnp.ones(n_eval), jnp.zeros(n_eval)
-        carry = (state, planner, ones, zeros, zeros, zeros)
+        zeros = jnp.zeros(n_eval)
+        sums = {k: zeros for k in ("return", "length", *state.metrics)}
         keys = jax.random.split(k_plan, self.spec.episode_length)
-        (_, _, _, ret, length, success), _ = jax.lax.scan(step, carry, keys)
-        return {"eval/success": success.mean(), "eval/return": ret.mean(),
-                "eval/length": length.mean()}
+        (_, _, _, sums, success), _ = jax.lax.scan(
+            step, (state, planner, jnp.ones(n_eval), sums, zeros), keys)
+        out = {"eval/success": success.mean(), "eval/return": sums.pop("return").mean(),
+               "eval/length": sums.pop("length").mean()}
+        return dict(out, **{f"eval/terms/{k}": v.mean() for k, v in sorted(sums.items())})
 
 
 # ---------------------------------------------------------------------- host side

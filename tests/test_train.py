@@ -71,6 +71,20 @@ def test_smoke_preset_learns_the_cooperative_task_in_every_seed(full_run, traine
     assert checkpoint.latest_step(run_dir) == TOTAL
 
 
+def test_logged_reward_terms_add_up_to_the_return(full_run):
+    # The toy reward is `distance` (-mean distance) + `together`; both logs decompose it.
+    seed_dir = os.path.join(full_run["run_dir"], "seed0")
+    rows = [r for r in read_csv(os.path.join(seed_dir, "metrics.csv")) if r["episodes"] > 0]
+    assert rows
+    for r in rows:
+        terms = r["episode_terms/distance"] + r["episode_terms/together"]
+        assert abs(terms - r["episode_return"]) < 1e-3 * (1 + abs(r["episode_return"])), r
+    for r in read_csv(os.path.join(seed_dir, "eval.csv")):
+        terms = r["eval/terms/distance"] + r["eval/terms/together"]
+        assert abs(terms - r["eval/return"]) < 1e-3 * (1 + abs(r["eval/return"])), r
+        assert r["eval/terms/together"] > 0  # the trained team meets (success needs it)
+
+
 def test_iteration_traces_once_across_phases(full_run, trainer):
     # Seeding, pretraining and training iterations of both seeds ran; one compilation.
     assert full_run["iterations"] > trainer.pretrain_iters + 2

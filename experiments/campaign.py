@@ -1,0 +1,196 @@
+"""Runs issue #6's training jobs side by side on one GPU machine, resumable across device calls.
+
+A lent machine runs one command at most 10 minutes, and only 64 MiB come back from it, so a
+3-seed job (its checkpoint holds three replay buffers, ~1 GB) cannot travel. A held machine,
+however, keeps the git-ignored ``runs/`` between calls. So each call of this script:
+
+1. for every named job, resumes the newest run under ``ROOT/<job>/<task>/`` that has a
+   checkpoint (``--resume``), or starts one; a job that already reached its step budget is
+   skipped;
+2. runs the jobs as concurrent processes that share the GPU (``XLA_PYTHON_CLIENT_PREALLOCATE=
+   false``: each takes the memory it needs instead of 75% of the card), every one with
+   ``--train.time-limit-s`` so that it checkpoints and evaluates before the call ends;
+3. every ``--pack-every`` seconds, and at the end, packs what must come back (CSVs, configs,
+   logs, learning curves, JSON records, rollouts; never checkpoints nor the compile cache) into
+   ``OUT/results.tgz``, so a call cut off mid-way still returns its curves;
+4. records ``--rollout`` jobs' trained teams (``experiments.rollout``, 2 episodes of seed 0)
+   for rendering on the workstation.
+
+The compile cache (``ROOT/.jax_cache``) is shared by the jobs and kept between calls, so a
+resumed job loads its compiled iteration instead of compiling it again (60-110 s on a GPU).
+
+    python -m experiments.campaign --budget-s 540 --jobs gate shepherd [--rollout shepherd]
+        [--root runs/gpu] [--out $OUT] [--preset default] [--dry-run]
+
+Each job is the default preset with a 300k-transition buffer per seed (``JOBS`` below); the
+exact commands are printed and logged to ``ROOT/<job>.log``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import subprocess
+import sys
+import tarfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from seqwm_jax import checkpoint
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training job of issue #6 (a task, a message mode, a number of vmapped seeds)."""
+
+    task: str
+    total_env_steps: int
+    num_seeds: int = 3
+    message_mode: str = "seq"
+
+
+JOBS = {
+    "gate": Job("gate", 1_000_000),
+    "gate_dec": Job("gate", 1_000_000, message_mode="dec"),
+    "pushbox": Job("pushbox", 3_000_000),
+    "pushbox_dec": Job("pushbox", 3_000_000, message_mode="dec"),
+    "shepherd": Job("shepherd", 1_000_000),
+    "gate5": Job("gate5", 1_000_000, num_seeds=1),
+}
+
+COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "10240",
+          "--train.checkpoint-every", "1000000")
+"""Options of every new job: a 300k buffer per seed (three seeds of the default 1M would not
+share one card with five other jobs), an evaluation every 8 training iterations of 128 envs,
+and checkpoints only where a job stops (it always checkpoints then)."""
+
+PACKED = ("*.csv", "*.json", "*.png", "*.npz", "*.log")
+"""What comes back from a call: small files only (checkpoints stay on the machine)."""
+
+
+def resumable_run(log_dir: str, task: str) -> tuple[str | None, int]:
+    """The newest run dir under ``log_dir/task`` with a checkpoint, and its step (0 if none)."""
+    for run_dir in sorted(glob.glob(os.path.join(log_dir, task, "*")), reverse=True):
+        step = checkpoint.latest_step(run_dir)
+        if step is not None:
+            return run_dir, step
+    return None, 0
+
+
+def job_command(name: str, job: Job, root: str, time_limit_s: float, preset: str = "default",
+                python: str = sys.executable) -> tuple[list[str], int]:
+    """The training command of job ``name`` for this call, and the env steps it starts from."""
+    log_dir = os.path.join(root, name)
+    run_dir, step = resumable_run(log_dir, job.task)
+    cmd = [python, "-m", "seqwm_jax.train"]
+    if run_dir is not None:
+        cmd += ["--resume", run_dir]
+    else:
+        cmd += ["--task", job.task, "--preset", preset, "--train.num-seeds",
+                str(job.num_seeds), "--model.message-mode", job.message_mode, *COMMON]
+    cmd += ["--train.log-dir", log_dir, "--train.total-env-steps", str(job.total_env_steps),
+            "--train.time-limit-s", f"{time_limit_s:.0f}"]
+    return cmd, step
+
+
+def pack(root: str, out_path: str) -> int:
+    """Writes the small result files under ``root`` to ``out_path`` (tar.gz); returns the count."""
+    files = sorted({f for pattern in PACKED
+                    for f in glob.glob(os.path.join(root, "**", pattern), recursive=True)
+                    if f"{os.sep}checkpoints{os.sep}" not in f and ".jax_cache" not in f})
+    tmp = out_path + ".tmp"
+    with tarfile.open(tmp, "w:gz") as tar:
+        for f in files:
+            tar.add(f, arcname=os.path.relpath(f, os.path.dirname(os.path.abspath(root))))
+    os.replace(tmp, out_path)  # a call cut off mid-write still returns the previous bundle
+    return len(files)
+
+
+def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_path: str,
+             pack_every: float) -> dict[str, int]:
+    """Runs the named jobs concurrently for at most ``train_s`` seconds; their return codes."""
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
+               JAX_COMPILATION_CACHE_DIR=os.path.abspath(os.path.join(root, ".jax_cache")))
+    procs = {}
+    for name in names:
+        job = JOBS[name]
+        cmd, step = job_command(name, job, root, train_s, preset)
+        if step >= job.total_env_steps:
+            print(f"[campaign] {name}: done ({step} env steps)", flush=True)
+            continue
+        print(f"[campaign] {name} from {step} env steps: {' '.join(cmd)}", flush=True)
+        log = open(os.path.join(root, f"{name}.log"), "a")
+        procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
+    last_pack = time.time()
+    while any(p.poll() is None for p, _ in procs.values()):
+        time.sleep(2)
+        if time.time() - last_pack > pack_every:
+            pack(root, out_path)
+            last_pack = time.time()
+    for _, log in procs.values():
+        log.close()
+    return {name: p.returncode for name, (p, _) in procs.items()}
+
+
+def record_rollouts(names: Sequence[str], root: str, deadline: float) -> None:
+    """Two evaluation episodes of seed 0 of each named job, saved next to its run (as
+    ``rollout.npz``), one job after another until ``deadline`` (a ``time.time()``)."""
+    for name in names:
+        run_dir, _ = resumable_run(os.path.join(root, name), JOBS[name].task)
+        if run_dir is None:
+            print(f"[campaign] rollout {name}: no checkpoint", flush=True)
+            continue
+        cmd = [sys.executable, "-m", "experiments.rollout", run_dir, "--seed-index", "0",
+               "--episodes", "2"]
+        print(f"[campaign] {' '.join(cmd)}", flush=True)
+        try:
+            subprocess.run(cmd, timeout=max(deadline - time.time(), 1.0), check=False)
+        except subprocess.TimeoutExpired:
+            print(f"[campaign] rollout {name}: cut off at the deadline", flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--jobs", nargs="+", choices=sorted(JOBS), required=True)
+    parser.add_argument("--budget-s", type=float, required=True,
+                        help="wall-clock of the whole call, rollouts and packing included")
+    parser.add_argument("--rollout", nargs="*", default=[], choices=sorted(JOBS),
+                        help="jobs whose trained team is recorded after training")
+    parser.add_argument("--rollout-s", type=float, default=90.0,
+                        help="time kept for the rollouts (all of them, run one after another)")
+    parser.add_argument("--root", default="runs/gpu")
+    parser.add_argument("--preset", default="default",
+                        help="of new jobs (resumed ones keep theirs); 'smoke' tries it on a CPU")
+    parser.add_argument("--out", default=os.environ.get("OUT", "."),
+                        help="where results.tgz goes (default $OUT)")
+    parser.add_argument("--margin-s", type=float, default=120.0,
+                        help="kept after the training time limit: process start-up and restore "
+                             "(before a job's clock starts), its last iteration, evaluation "
+                             "(~55 s to compile on a GPU) and checkpoint")
+    parser.add_argument("--pack-every", type=float, default=45.0)
+    parser.add_argument("--dry-run", action="store_true", help="print the commands only")
+    args = parser.parse_args(argv)
+    start = time.time()
+    os.makedirs(args.root, exist_ok=True)
+    kept = args.margin_s + (args.rollout_s if args.rollout else 0.0)
+    train_s = args.budget_s - kept
+    if train_s <= 0:
+        raise ValueError(f"--budget-s {args.budget_s:g} leaves no time to train: the margin and "
+                         f"the rollouts keep {kept:g} s")
+    if args.dry_run:
+        for name in args.jobs:
+            print(" ".join(job_command(name, JOBS[name], args.root, train_s, args.preset)[0]))
+        return
+    out_path = os.path.join(args.out, "results.tgz")
+    codes = run_jobs(args.jobs, args.root, train_s, args.preset, out_path, args.pack_every)
+    print(f"[campaign] return codes {codes} after {time.time() - start:.0f} s", flush=True)
+    if args.rollout:
+        record_rollouts(args.rollout, args.root, start + args.budget_s - 15.0)
+    print(f"[campaign] packed {pack(args.root, out_path)} files into {out_path} after "
+          f"{time.time() - start:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""experiments.campaign without training: which run a job resumes, its command, what is packed."""
+
+from __future__ import annotations
+
+import os
+import tarfile
+
+import jax.numpy as jnp
+
+from experiments.campaign import JOBS, job_command, pack, resumable_run
+from seqwm_jax import checkpoint
+
+
+def _run(root, name: str, stamp: str, step: int | None) -> str:
+    run_dir = os.path.join(root, name, JOBS[name].task, stamp)
+    os.makedirs(os.path.join(run_dir, "seed0"), exist_ok=True)
+    if step is not None:
+        checkpoint.save(run_dir, step, {"w": jnp.ones(3)}, {"env_steps": step})
+    return run_dir
+
+
+def test_a_job_resumes_its_newest_checkpointed_run_and_starts_fresh_without_one(tmp_path):
+    root = str(tmp_path)
+    cmd, step = job_command("gate_dec", JOBS["gate_dec"], root, 300)
+    assert step == 0 and "--resume" not in cmd
+    flag = lambda c, name: c[c.index(name) + 1]  # noqa: E731
+    assert flag(cmd, "--task") == "gate" and flag(cmd, "--model.message-mode") == "dec"
+    assert flag(cmd, "--train.num-seeds") == "3" and flag(cmd, "--train.time-limit-s") == "300"
+
+    older = _run(root, "gate_dec", "20261215-100000", 20_480)
+    _run(root, "gate_dec", "20261215-110000", None)  # killed before its first checkpoint
+    assert resumable_run(os.path.join(root, "gate_dec"), "gate") == (older, 20_480)
+    cmd, step = job_command("gate_dec", JOBS["gate_dec"], root, 250)
+    assert step == 20_480 and flag(cmd, "--resume") == older
+    # Resuming may change schedule options only: the model and seeds come from config.json.
+    assert "--task" not in cmd and "--model.message-mode" not in cmd
+    assert flag(cmd, "--train.total-env-steps") == str(JOBS["gate_dec"].total_env_steps)
+    assert flag(cmd, "--train.log-dir") == os.path.join(root, "gate_dec")
+
+
+def test_pack_returns_the_curves_but_neither_checkpoints_nor_the_compile_cache(tmp_path):
+    root = os.path.join(str(tmp_path), "gpu")
+    run_dir = _run(root, "shepherd", "20261215-100000", 10_240)
+    for rel in ("seed0/eval.csv", "seed0/learning_curve.png", "config.json"):
+        with open(os.path.join(run_dir, rel), "w") as f:
+            f.write("x")
+    os.makedirs(os.path.join(root, ".jax_cache"))
+    with open(os.path.join(root, ".jax_cache", "prog.json"), "w") as f:
+        f.write("{}")
+    with open(os.path.join(root, "shepherd.log"), "w") as f:
+        f.write("log")
+    out = os.path.join(str(tmp_path), "results.tgz")
+    assert pack(root, out) == 4
+    with tarfile.open(out) as tar:
+        names = tar.getnames()
+    assert "gpu/shepherd.log" in names
+    assert any(n.endswith("seed0/eval.csv") for n in names)
+    assert not any("checkpoints" in n or ".jax_cache" in n for n in names), names
