@@ -7,6 +7,8 @@ the first evaluation at which the seeds' mean success reached 0.9; the figures s
 and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A second table
 compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
 finished by a common env step, which also covers runs that stopped before an evaluation.
+A third gives, per seed, the env step by which its first training episode succeeded: a seed
+that never gets there has not explored its way to the task's success.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
         [--train-steps 19200]
@@ -93,6 +95,26 @@ def training_table(groups: dict[str, Runs], upto: float) -> str:
     return "\n".join(lines)
 
 
+def first_training_success(rows: list[dict[str, float]]) -> float | None:
+    """The env step of the first logged iteration in which a training episode succeeded."""
+    for r in rows:
+        if r.get("episodes", 0) > 0 and r["episode_success"] > 0:
+            return r["env_steps"]
+    return None
+
+
+def exploration_table(groups: dict[str, Runs]) -> str:
+    lines = ["| setting | env steps | seeds that never succeeded in training | first training "
+             "success per seed (env steps) |", "| --- | --- | --- | --- |"]
+    for name, runs in groups.items():
+        firsts = [first_training_success(r) for r in runs]
+        never = sum(f is None for f in firsts)
+        text = ", ".join("never" if f is None else f"{f:,.0f}" for f in firsts)
+        lines.append(f"| {name} | {min(r[-1]['env_steps'] for r in runs):,.0f} | "
+                     f"{never} of {len(runs)} | {text} |")
+    return "\n".join(lines)
+
+
 def figures(groups: dict[str, Runs], out: str) -> None:
     import matplotlib
 
@@ -134,7 +156,10 @@ def main() -> None:
     groups = load_groups(args.results)
     print(table(groups))
     print()
-    print(training_table(load_groups(args.results, "metrics.csv"), args.train_steps))
+    training = load_groups(args.results, "metrics.csv")
+    print(training_table(training, args.train_steps))
+    print()
+    print(exploration_table(training))
     figures(groups, args.figures)
 
 

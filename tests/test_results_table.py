@@ -53,3 +53,13 @@ def test_training_table_weights_episodes_up_to_the_step(results):
     assert rates == pytest.approx([(k + 4) / 8 for k in range(3)])
     assert "| task_card | 3 | 24 |" in rt.training_table(groups, 150)
     assert "task_card" not in rt.training_table(groups, 10_000)  # no seed got that far
+
+
+def test_exploration_table_names_the_first_training_success_of_each_seed(results):
+    # seed 0's first finished episodes fail (success 0.25 * 0); seeds 1, 2 succeed at once
+    groups = rt.load_groups(results, "metrics.csv")
+    firsts = [rt.first_training_success(r) for r in groups["task_card"]]
+    assert firsts == [150, 100, 100]
+    assert rt.first_training_success([{"env_steps": 50, "episodes": 3,
+                                       "episode_success": 0.0}]) is None
+    assert "| task_card | 300 | 0 of 3 | 150, 100, 100 |" in rt.exploration_table(groups)
