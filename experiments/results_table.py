@@ -8,10 +8,12 @@ and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A 
 compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
 finished by a common env step, which also covers runs that stopped before an evaluation.
 A third gives, per seed, the env step by which its first training episode succeeded: a seed
-that never gets there has not explored its way to the task's success.
+that never gets there has not explored its way to the task's success. ``--terms SETTING``
+prints, per seed of one setting and per third of its run, the training episodes' reward terms
+and counters (``episode_terms/*``, logged since ``bacb026``): how each seed's return was made.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
-        [--train-steps 19200]
+        [--train-steps 19200] [--terms SETTING]
 """
 
 from __future__ import annotations
@@ -115,6 +117,33 @@ def exploration_table(groups: dict[str, Runs]) -> str:
     return "\n".join(lines)
 
 
+def window_means(rows: list[dict[str, float]], lo: float, hi: float) -> dict[str, float]:
+    """Episode-weighted means of the ``episode_*`` columns over training episodes finished in
+    ``(lo, hi]`` env steps, and their count ``episodes``."""
+    rows = [r for r in rows if lo < r["env_steps"] <= hi and r.get("episodes", 0) > 0]
+    count = sum(r["episodes"] for r in rows)
+    keys = sorted({k for r in rows for k in r if k.startswith("episode_")})
+    means = {k: sum(r[k] * r["episodes"] for r in rows) / count for k in keys} if count else {}
+    return {"episodes": count, **means}
+
+
+def terms_table(runs: Runs, parts: int = 3) -> str:
+    """Per seed and per ``parts``-th of the run: training episodes and their mean terms."""
+    end = min(r[-1]["env_steps"] for r in runs)
+    edges = [end * i / parts for i in range(parts + 1)]
+    windows = list(zip(edges[:-1], edges[1:], strict=True))
+    cells = [[window_means(r, lo, hi) for lo, hi in windows] for r in runs]
+    names = sorted({k for seed in cells for w in seed for k in w if k.startswith("episode_")})
+    short = [n.removeprefix("episode_terms/").removeprefix("episode_") for n in names]
+    lines = ["| seed | env steps | episodes | " + " | ".join(short) + " |",
+             "|" + " --- |" * (3 + len(names))]
+    for k, seed in enumerate(cells):
+        for (lo, hi), w in zip(windows, seed, strict=True):
+            values = " | ".join(f"{w[n]:.2f}" if n in w else "–" for n in names)
+            lines.append(f"| {k} | {lo:,.0f}–{hi:,.0f} | {w['episodes']:.0f} | {values} |")
+    return "\n".join(lines)
+
+
 def figures(groups: dict[str, Runs], out: str) -> None:
     import matplotlib
 
@@ -152,7 +181,11 @@ def main() -> None:
     parser.add_argument("--figures", default="docs/figures")
     parser.add_argument("--train-steps", type=float, default=19_200,
                         help="env step (per seed) up to which training episodes are compared")
+    parser.add_argument("--terms", help="print this setting's reward-term table only")
     args = parser.parse_args()
+    if args.terms:
+        print(terms_table(load_groups(args.results, "metrics.csv")[args.terms]))
+        return
     groups = load_groups(args.results)
     print(table(groups))
     print()

@@ -63,3 +63,18 @@ def test_exploration_table_names_the_first_training_success_of_each_seed(results
     assert rt.first_training_success([{"env_steps": 50, "episodes": 3,
                                        "episode_success": 0.0}]) is None
     assert "| task_card | 300 | 0 of 3 | 150, 100, 100 |" in rt.exploration_table(groups)
+
+
+def test_terms_table_weights_each_window_by_its_episodes(tmp_path):
+    rows = [{"env_steps": 100, "episodes": 1, "episode_return": 1.0, "episode_success": 0.0,
+             "episode_terms/collision": -4.0},
+            {"env_steps": 200, "episodes": 3, "episode_return": 5.0, "episode_success": 1.0,
+             "episode_terms/collision": 0.0},
+            {"env_steps": 300, "episodes": 2, "episode_return": 9.0, "episode_success": 1.0,
+             "episode_terms/collision": -1.0}]
+    w = rt.window_means(rows, 0, 200)
+    assert w["episodes"] == 4 and w["episode_terms/collision"] == pytest.approx(-1.0)
+    assert w["episode_return"] == pytest.approx(4.0)
+    table = rt.terms_table([rows], parts=3)
+    assert "| seed | env steps | episodes | return | success | collision |" in table
+    assert "| 0 | 200–300 | 2 | 9.00 | 1.00 | -1.00 |" in table
