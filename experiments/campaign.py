@@ -173,7 +173,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = parser.parse_args(argv)
     start = time.time()
-    os.makedirs(args.root, exist_ok=True)
     kept = args.margin_s + (args.rollout_s if args.rollout else 0.0)
     train_s = args.budget_s - kept
     if train_s <= 0:
@@ -183,6 +182,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         for name in args.jobs:
             print(" ".join(job_command(name, JOBS[name], args.root, train_s, args.preset)[0]))
         return
+    os.makedirs(args.root, exist_ok=True)
     out_path = os.path.join(args.out, "results.tgz")
     codes = run_jobs(args.jobs, args.root, train_s, args.preset, out_path, args.pack_every)
     print(f"[campaign] return codes {codes} after {time.time() - start:.0f} s", flush=True)

@@ -7,8 +7,8 @@ the first evaluation at which the seeds' mean success reached 0.9; the figures s
 and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A second table
 compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
 finished by a common env step, which also covers runs that stopped before an evaluation.
-A third gives, per seed, the env step by which its first training episode succeeded: a seed
-that never gets there has not explored its way to the task's success. ``--terms SETTING``
+A third gives each seed's training-episode success over the last third of its run and counts
+the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING``
 prints, per seed of one setting and per third of its run, the training episodes' reward terms
 and counters (``episode_terms/*``, logged since ``bacb026``): how each seed's return was made.
 
@@ -97,26 +97,6 @@ def training_table(groups: dict[str, Runs], upto: float) -> str:
     return "\n".join(lines)
 
 
-def first_training_success(rows: list[dict[str, float]]) -> float | None:
-    """The env step of the first logged iteration in which a training episode succeeded."""
-    for r in rows:
-        if r.get("episodes", 0) > 0 and r["episode_success"] > 0:
-            return r["env_steps"]
-    return None
-
-
-def exploration_table(groups: dict[str, Runs]) -> str:
-    lines = ["| setting | env steps | seeds that never succeeded in training | first training "
-             "success per seed (env steps) |", "| --- | --- | --- | --- |"]
-    for name, runs in groups.items():
-        firsts = [first_training_success(r) for r in runs]
-        never = sum(f is None for f in firsts)
-        text = ", ".join("never" if f is None else f"{f:,.0f}" for f in firsts)
-        lines.append(f"| {name} | {min(r[-1]['env_steps'] for r in runs):,.0f} | "
-                     f"{never} of {len(runs)} | {text} |")
-    return "\n".join(lines)
-
-
 def window_means(rows: list[dict[str, float]], lo: float, hi: float) -> dict[str, float]:
     """Episode-weighted means of the ``episode_*`` columns over training episodes finished in
     ``(lo, hi]`` env steps, and their count ``episodes``."""
@@ -141,6 +121,21 @@ def terms_table(runs: Runs, parts: int = 3) -> str:
         for (lo, hi), w in zip(windows, seed, strict=True):
             values = " | ".join(f"{w[n]:.2f}" if n in w else "–" for n in names)
             lines.append(f"| {k} | {lo:,.0f}–{hi:,.0f} | {w['episodes']:.0f} | {values} |")
+    return "\n".join(lines)
+
+
+def late_table(groups: dict[str, Runs], threshold: float = 0.5) -> str:
+    """Per setting: each seed's training-episode success over the last third of the run
+    (common to its seeds), and how many seeds stay below ``threshold`` there."""
+    lines = [f"| setting | last third (env steps) | seeds below {threshold:g} | training success "
+             "per seed, last third |", "| --- | --- | --- | --- |"]
+    for name, runs in groups.items():
+        end = min(r[-1]["env_steps"] for r in runs)
+        rates = [window_means(r, 2 * end / 3, end).get("episode_success", float("nan"))
+                 for r in runs]
+        below = sum(not rate >= threshold for rate in rates)  # NaN: no episode ended there
+        lines.append(f"| {name} | {2 * end / 3:,.0f}–{end:,.0f} | {below} of {len(runs)} | "
+                     f"{', '.join(f'{x:.2f}' for x in rates)} |")
     return "\n".join(lines)
 
 
@@ -192,7 +187,7 @@ def main() -> None:
     training = load_groups(args.results, "metrics.csv")
     print(training_table(training, args.train_steps))
     print()
-    print(exploration_table(training))
+    print(late_table(training))
     figures(groups, args.figures)
 
 

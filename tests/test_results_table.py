@@ -55,14 +55,11 @@ def test_training_table_weights_episodes_up_to_the_step(results):
     assert "task_card" not in rt.training_table(groups, 10_000)  # no seed got that far
 
 
-def test_exploration_table_names_the_first_training_success_of_each_seed(results):
-    # seed 0's first finished episodes fail (success 0.25 * 0); seeds 1, 2 succeed at once
+def test_late_table_counts_the_seeds_stuck_in_the_last_third(results):
+    # last third of 300 steps = (200, 300]: every seed's episodes there succeed (1.0)
     groups = rt.load_groups(results, "metrics.csv")
-    firsts = [rt.first_training_success(r) for r in groups["task_card"]]
-    assert firsts == [150, 100, 100]
-    assert rt.first_training_success([{"env_steps": 50, "episodes": 3,
-                                       "episode_success": 0.0}]) is None
-    assert "| task_card | 300 | 0 of 3 | 150, 100, 100 |" in rt.exploration_table(groups)
+    assert "| task_card | 200–300 | 0 of 3 | 1.00, 1.00, 1.00 |" in rt.late_table(groups)
+    assert "| task_card | 200–300 | 3 of 3 |" in rt.late_table(groups, threshold=1.5)
 
 
 def test_terms_table_weights_each_window_by_its_episodes(tmp_path):

@@ -17,7 +17,9 @@ from seqwm_jax.config import preset
 from seqwm_jax.logger import read_csv
 from seqwm_jax.train import SEED, Trainer, train
 
-TOTAL = 3_200  # both seeds are at 1.0 by 3,200 steps; 2,400 sits on the edge (0.25-1.0 by jax version)
+# Both seeds are at 1.0 by 3,200 steps; at 2,400 seed 0 sat on the edge (0.25-0.62 success
+# under jax 0.10.1 and 0.10.2 numerics).
+TOTAL = 3_200
 
 
 @pytest.fixture(scope="module")
