@@ -33,14 +33,17 @@ from seqwm_jax.train import Trainer, load_config
 
 
 def restore(run_dir: str, state: Any) -> Any:
-    """The latest checkpoint of ``run_dir`` in the structure of ``state``; a checkpoint written
-    before multi-seed training (no seed axis) is restored as one run."""
+    """``state`` with its agent and env-step counters from the latest checkpoint of
+    ``run_dir`` (only those are read, so the checkpoints of runs whose other state parts have
+    since changed layout stay readable); a checkpoint written before multi-seed training (no
+    seed axis) is restored as one run."""
+    fields = ("agent", "env_steps")
     try:
-        return checkpoint.restore(run_dir, state)[0]
+        return checkpoint.restore(run_dir, state, only=fields)[0]
     except checkpoint.CheckpointError:
         if np.ndim(state.env_steps) == 0:
             raise
-        return checkpoint.restore(run_dir, jax.tree.map(lambda x: x[0], state))[0]
+        return checkpoint.restore(run_dir, jax.tree.map(lambda x: x[0], state), only=fields)[0]
 
 
 def team_params(trainer: Trainer, run_dir: str, seed_index: int,

@@ -10,6 +10,7 @@ killed mid-save leaves the previous checkpoint intact and no half-written one is
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -67,15 +68,16 @@ def _leaf_name(keys: tuple[Any, ...]) -> str:
     return "/".join(parts)
 
 
-def _check_matches(path: str, stored: Any, target: Any) -> None:
-    """Raises :class:`CheckpointError` naming the first leaf whose structure/shape/dtype differ."""
+def _check_matches(path: str, stored: Any, target: Any, partial: bool = False) -> None:
+    """Raises :class:`CheckpointError` naming the first leaf whose structure/shape/dtype differ
+    (``partial``: the checkpoint may hold leaves the target does not ask for)."""
     stored_leaves = dict(jax.tree_util.tree_flatten_with_path(stored)[0])
     target_leaves = dict(jax.tree_util.tree_flatten_with_path(target)[0])
     fmt = _leaf_name
     if not stored_leaves:
         raise CheckpointError(f"checkpoint {path} has no readable state (corrupt metadata?)")
     missing = set(map(fmt, target_leaves)) - set(map(fmt, stored_leaves))
-    extra = set(map(fmt, stored_leaves)) - set(map(fmt, target_leaves))
+    extra = set() if partial else set(map(fmt, stored_leaves)) - set(map(fmt, target_leaves))
     if missing or extra:
         raise CheckpointError(
             f"checkpoint {path} does not match this run: missing {sorted(missing)[:5]}, "
@@ -91,8 +93,14 @@ def _check_matches(path: str, stored: Any, target: Any) -> None:
                 "(different config or task?)")
 
 
-def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
+def restore(run_dir: str, target: Any, step: int | None = None,
+            only: Sequence[str] | None = None) -> tuple[Any, dict[str, Any]]:
     """Restores checkpoint ``step`` (default: latest) into the structure of ``target``.
+
+    ``only`` names top-level fields of ``target`` (e.g. ``("agent", "env_steps")``): just
+    those are read, and the rest of ``target`` is returned as given. Readers of the
+    parameters use it, so a checkpoint stays readable by them when other parts of the state
+    change layout.
 
     Raises :class:`CheckpointError` naming the directory and the mismatch when the checkpoint
     is absent, unreadable, or shaped differently from ``target``.
@@ -109,10 +117,18 @@ def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, di
         mgr.close()
         raise CheckpointError(f"checkpoint {path} is unreadable: {err}") from err
     flat_target = _flat(target)
-    _check_matches(path, stored, flat_target)
+    if only is not None:
+        flat_target = {k: v for k, v in flat_target.items()
+                       if any(k == f or k.startswith(f"{f}__") for f in only)}
+    _check_matches(path, stored, flat_target, partial=only is not None)
+    if only is None:
+        item = ocp.args.StandardRestore(flat_target)
+    else:
+        item = ocp.args.PyTreeRestore(
+            flat_target, restore_args=ocp.checkpoint_utils.construct_restore_args(flat_target),
+            partial_restore=True)
     try:
-        out = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(flat_target), meta=ocp.args.JsonRestore()))
+        out = mgr.restore(step, args=ocp.args.Composite(state=item, meta=ocp.args.JsonRestore()))
     except Exception as err:
         raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {err}") from err
     finally:

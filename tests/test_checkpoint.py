@@ -29,3 +29,20 @@ def test_a_differently_shaped_target_is_named(tmp_path):
     wrong = dict(_state(1.0), w=jnp.zeros((3, 2)))
     with pytest.raises(checkpoint.CheckpointError, match="w"):
         checkpoint.restore(str(tmp_path), wrong)
+
+
+def test_only_the_named_fields_are_read_when_the_rest_changed_layout(tmp_path):
+    # A reader of the parameters must not depend on the layout of the rest of the state.
+    checkpoint.save(str(tmp_path), 3, {"agent": {"w": 2 * jnp.ones(3)}, "stats": jnp.zeros(4),
+                                       "env_steps": jnp.int32(3)}, {"env_steps": 3})
+    now = {"agent": {"w": jnp.zeros(3)}, "stats": {"sums": jnp.ones(2)},
+           "env_steps": jnp.int32(0)}
+    with pytest.raises(checkpoint.CheckpointError, match="stats"):
+        checkpoint.restore(str(tmp_path), now)
+    restored, meta = checkpoint.restore(str(tmp_path), now, only=("agent", "env_steps"))
+    np.testing.assert_array_equal(restored["agent"]["w"], 2 * np.ones(3))
+    assert int(restored["env_steps"]) == 3 and meta == {"env_steps": 3}
+    np.testing.assert_array_equal(restored["stats"]["sums"], np.ones(2))  # returned as given
+    wrong = dict(now, agent={"w": jnp.zeros(5)})
+    with pytest.raises(checkpoint.CheckpointError, match="agent__w"):
+        checkpoint.restore(str(tmp_path), wrong, only=("agent",))
