@@ -11,13 +11,16 @@ agent order, once per variant of the planner config:
   at execution, with the communication cache (the predecessor's cached trajectory shifted by
   one step) and without it (an empty slot); ``--drop 1`` without the cache plans with no
   messages at all (DecWM's input at test time, with the SeqWM-trained models);
-* ``order``: the fixed agent order against the reversed one (who gives way to whom).
+* ``order``: the fixed agent order against the reversed one (who gives way to whom);
+* ``variants``: any PlannerConfig fields, e.g. ``--variants num_samples=512,iterations=6``
+  (more search than the team was trained with: does a better plan exist in its own model?).
 
 Every variant uses the same episodes (same reset and planner keys). Writes a JSON record and
 prints markdown tables.
 
     python -m experiments.planner_sweep RUN_DIR [--seed-index K] [--episodes 32]
         [--kl none 0 0.1 0.5 1 2 5] [--drop 0 0.1 0.3 0.5] [--order fixed reversed]
+        [--variants FIELD=VALUE[,FIELD=VALUE...] ...]
         [--out RUN_DIR/planner_sweep.json]
 """
 
@@ -103,6 +106,23 @@ def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
             "first_call_s": first}
 
 
+def parse_variant(text: str, base: PlannerConfig) -> dict[str, Any]:
+    """``"num_samples=512,iterations=6"`` -> PlannerConfig overrides, typed like ``base``'s
+    fields; an unknown field or a bad value raises ``ValueError`` naming it."""
+    fields = {f.name: f for f in dataclasses.fields(PlannerConfig)}
+    over: dict[str, Any] = {}
+    for item in filter(None, text.split(",")):
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"--variants: {item!r} is not FIELD=VALUE with FIELD one of "
+                             f"{sorted(fields)}")
+        current = getattr(base, name)
+        kind = float if current is None else type(current)
+        over[name] = value.lower() == "true" if kind is bool else kind(value)
+    dataclasses.replace(base, **over)  # validates
+    return over
+
+
 def markdown(rows: list[dict], cols: list[str]) -> str:
     fmt = lambda v: "–" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
     lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
@@ -121,6 +141,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="exec_drop_prob values, each with and without the cache")
     parser.add_argument("--order", nargs="*", default=["fixed", "reversed"],
                         choices=["fixed", "reversed"], help="agent orders to compare")
+    parser.add_argument("--variants", nargs="*", default=[],
+                        help="PlannerConfig overrides, one comma-separated set per variant")
     parser.add_argument("--reps", type=int, default=3, help="timed repeats per variant")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/planner_sweep.json)")
     args = parser.parse_args(argv)
@@ -131,7 +153,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     key = jax.random.key(12345)
     record = {"run_dir": args.run_dir, "task": cfg.task, "seed_index": args.seed_index,
               "env_steps": env_steps, "episodes": args.episodes,
-              "device": jax.devices()[0].device_kind, "kl": [], "drop": [], "order": []}
+              "device": jax.devices()[0].device_kind, "kl": [], "drop": [], "order": [],
+              "variants": []}
     out = args.out or os.path.join(args.run_dir, "planner_sweep.json")
 
     def save(section: str, row: dict) -> None:
@@ -154,6 +177,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         order = list(range(n)) if name == "fixed" else list(range(n))[::-1]
         save("order", {"order": name, **evaluate_variant(trainer, params, {}, key,
                                                          args.episodes, 0, order)})
+    for text in args.variants:
+        save("variants", {"variant": text, **evaluate_variant(
+            trainer, params, parse_variant(text, cfg.planner), key, args.episodes, 0)})
     print(f"\n{cfg.task}, run {args.seed_index}, {env_steps} env steps, {args.episodes} "
           f"episodes, {record['device']}\n")
     print(markdown(record["kl"], ["kl_threshold", "iterations_per_agent_step",
@@ -162,6 +188,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(markdown(record["drop"], ["exec_drop_prob", "use_cache", "success", "return"]))
     print()
     print(markdown(record["order"], ["order", "success", "return", "length"]))
+    if record["variants"]:
+        print()
+        print(markdown(record["variants"], ["variant", "iterations_per_agent_step", "success",
+                                            "return"]))
 
 
 if __name__ == "__main__":
