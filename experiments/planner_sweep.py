@@ -109,7 +109,7 @@ def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
 def parse_variant(text: str, base: PlannerConfig) -> dict[str, Any]:
     """``"num_samples=512,iterations=6"`` -> PlannerConfig overrides, typed like ``base``'s
     fields; an unknown field or a bad value raises ``ValueError`` naming it."""
-    fields = {f.name: f for f in dataclasses.fields(PlannerConfig)}
+    fields = {f.name for f in dataclasses.fields(PlannerConfig)}
     over: dict[str, Any] = {}
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")

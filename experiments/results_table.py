@@ -8,9 +8,9 @@ and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A 
 compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
 finished by a common env step, which also covers runs that stopped before an evaluation.
 A third gives each seed's training-episode success over the last third of its run and counts
-the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING``
-prints, per seed of one setting and per third of its run, the training episodes' reward terms
-and counters (``episode_terms/*``, logged since ``bacb026``): how each seed's return was made.
+the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` prints, per seed of one
+setting and per third of its run, the training episodes' reward terms and counters
+(``episode_terms/*``, logged since ``bacb026``): how each seed's return was made.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
         [--train-steps 19200] [--terms SETTING]
@@ -71,16 +71,24 @@ def table(groups: dict[str, Runs]) -> str:
     return "\n".join(lines)
 
 
+def window_means(rows: list[dict[str, float]], lo: float, hi: float) -> dict[str, float]:
+    """Episode-weighted means of the ``episode_*`` columns over training episodes finished in
+    ``(lo, hi]`` env steps, and their count ``episodes``."""
+    rows = [r for r in rows if lo < r["env_steps"] <= hi and r.get("episodes", 0) > 0]
+    count = sum(r["episodes"] for r in rows)
+    keys = sorted({k for r in rows for k in r if k.startswith("episode_")})
+    means = {k: sum(r[k] * r["episodes"] for r in rows) / count for k in keys} if count else {}
+    return {"episodes": count, **means}
+
+
 def training_success(rows: list[dict[str, float]], upto: float) -> tuple[float, float]:
     """(success rate, episodes) over one seed's training episodes finished by env step ``upto``.
 
     Each ``metrics.csv`` row holds the mean success of the episodes that ended in its
     iteration; weighting by their count gives the rate over all of them.
     """
-    rows = [r for r in rows if r["env_steps"] <= upto and r.get("episodes", 0) > 0]
-    episodes = sum(r["episodes"] for r in rows)
-    hits = sum(r["episode_success"] * r["episodes"] for r in rows)
-    return (hits / episodes if episodes else float("nan")), episodes
+    w = window_means(rows, -math.inf, upto)
+    return w.get("episode_success", float("nan")), w["episodes"]
 
 
 def training_table(groups: dict[str, Runs], upto: float) -> str:
@@ -95,16 +103,6 @@ def training_table(groups: dict[str, Runs], upto: float) -> str:
         lines.append(f"| {name} | {len(runs)} | {int(sum(counts))} | {m:.2f}{ci_text} | "
                      f"{', '.join(f'{x:.2f}' for x in rates)} |")
     return "\n".join(lines)
-
-
-def window_means(rows: list[dict[str, float]], lo: float, hi: float) -> dict[str, float]:
-    """Episode-weighted means of the ``episode_*`` columns over training episodes finished in
-    ``(lo, hi]`` env steps, and their count ``episodes``."""
-    rows = [r for r in rows if lo < r["env_steps"] <= hi and r.get("episodes", 0) > 0]
-    count = sum(r["episodes"] for r in rows)
-    keys = sorted({k for r in rows for k in r if k.startswith("episode_")})
-    means = {k: sum(r[k] * r["episodes"] for r in rows) / count for k in keys} if count else {}
-    return {"episodes": count, **means}
 
 
 def terms_table(runs: Runs, parts: int = 3) -> str:
