@@ -108,11 +108,16 @@ def pack(root: str, out_path: str) -> int:
     return len(files)
 
 
+def _gpu_env(root: str) -> dict[str, str]:
+    """The environment of every process of a call: memory on demand (several share the card)
+    and the shared compile cache."""
+    return dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
+                JAX_COMPILATION_CACHE_DIR=os.path.abspath(os.path.join(root, ".jax_cache")))
+
+
 def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_path: str,
              pack_every: float) -> dict[str, int]:
     """Runs the named jobs concurrently for at most ``train_s`` seconds; their return codes."""
-    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
-               JAX_COMPILATION_CACHE_DIR=os.path.abspath(os.path.join(root, ".jax_cache")))
     procs = {}
     for name in names:
         job = JOBS[name]
@@ -122,7 +127,8 @@ def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_p
             continue
         print(f"[campaign] {name} from {step} env steps: {' '.join(cmd)}", flush=True)
         log = open(os.path.join(root, f"{name}.log"), "a")
-        procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
+        procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                        env=_gpu_env(root)), log)
     last_pack = time.time()
     while any(p.poll() is None for p, _ in procs.values()):
         time.sleep(2)
@@ -136,7 +142,9 @@ def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_p
 
 def record_rollouts(names: Sequence[str], root: str, deadline: float) -> None:
     """Two evaluation episodes of seed 0 of each named job, saved next to its run (as
-    ``rollout.npz``), one job after another until ``deadline`` (a ``time.time()``)."""
+    ``rollout.npz``); the jobs' recordings run side by side (each compiles its own episode)
+    and any still running at ``deadline`` (a ``time.time()``) is stopped."""
+    procs = {}
     for name in names:
         run_dir, _ = resumable_run(os.path.join(root, name), JOBS[name].task)
         if run_dir is None:
@@ -145,9 +153,12 @@ def record_rollouts(names: Sequence[str], root: str, deadline: float) -> None:
         cmd = [sys.executable, "-m", "experiments.rollout", run_dir, "--seed-index", "0",
                "--episodes", "2"]
         print(f"[campaign] {' '.join(cmd)}", flush=True)
-        try:
-            subprocess.run(cmd, timeout=max(deadline - time.time(), 1.0), check=False)
-        except subprocess.TimeoutExpired:
+        procs[name] = subprocess.Popen(cmd, env=_gpu_env(root))
+    while any(p.poll() is None for p in procs.values()) and time.time() < deadline:
+        time.sleep(1)
+    for name, p in procs.items():
+        if p.poll() is None:
+            p.kill()
             print(f"[campaign] rollout {name}: cut off at the deadline", flush=True)
 
 
@@ -159,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--rollout", nargs="*", default=[], choices=sorted(JOBS),
                         help="jobs whose trained team is recorded after training")
     parser.add_argument("--rollout-s", type=float, default=90.0,
-                        help="time kept for the rollouts (all of them, run one after another)")
+                        help="time kept for the rollouts (they run side by side)")
     parser.add_argument("--root", default="runs/gpu")
     parser.add_argument("--preset", default="default",
                         help="of new jobs (resumed ones keep theirs); 'smoke' tries it on a CPU")
