@@ -131,9 +131,11 @@ def late_table(groups: dict[str, Runs], threshold: float = 0.5) -> str:
         end = min(r[-1]["env_steps"] for r in runs)
         rates = [window_means(r, 2 * end / 3, end).get("episode_success", float("nan"))
                  for r in runs]
-        below = sum(not rate >= threshold for rate in rates)  # NaN: no episode ended there
-        lines.append(f"| {name} | {2 * end / 3:,.0f}–{end:,.0f} | {below} of {len(runs)} | "
-                     f"{', '.join(f'{x:.2f}' for x in rates)} |")
+        known = [rate for rate in rates if not math.isnan(rate)]  # NaN: no episode ended there
+        below = sum(rate < threshold for rate in known)
+        lines.append(f"| {name} | {2 * end / 3:,.0f}–{end:,.0f} | "
+                     f"{f'{below} of {len(known)}' if known else 'no episode ended'} | "
+                     f"{', '.join('–' if math.isnan(x) else f'{x:.2f}' for x in rates)} |")
     return "\n".join(lines)
 
 

@@ -62,6 +62,19 @@ def test_late_table_counts_the_seeds_stuck_in_the_last_third(results):
     assert "| task_card | 200–300 | 3 of 3 |" in rt.late_table(groups, threshold=1.5)
 
 
+def test_late_table_does_not_count_a_seed_without_episodes_there_as_stuck(results):
+    # Synchronous 150-step episodes end only every 19,200 env steps on Gate: a last third
+    # with no finished episode says nothing about the seed.
+    groups = rt.load_groups(results, "metrics.csv")
+    runs = [[r for r in run if r["env_steps"] != 300] + [{"env_steps": 300, "episodes": 0}]
+            for run in groups["task_card"]]
+    runs[0] = groups["task_card"][0]
+    assert "| task_card | 200–300 | 0 of 1 | 1.00, –, – |" in rt.late_table({"task_card": runs})
+    runs[0] = runs[1]
+    assert "| task_card | 200–300 | no episode ended | –, –, – |" in rt.late_table(
+        {"task_card": runs})
+
+
 def test_terms_table_weights_each_window_by_its_episodes(tmp_path):
     rows = [{"env_steps": 100, "episodes": 1, "episode_return": 1.0, "episode_success": 0.0,
              "episode_terms/collision": -4.0},
