@@ -40,7 +40,7 @@ import jax.numpy as jnp
 
 from experiments.rollout import team_params
 from seqwm_jax.config import PlannerConfig
-from seqwm_jax.planner import init_planner_state, plan
+from seqwm_jax.evaluation import episode_success, episode_sums, planner_episode
 from seqwm_jax.train import Trainer, load_config
 
 
@@ -52,32 +52,21 @@ def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
     Metrics: success (any step), return, length, and the MPPI iterations used, summed over
     alive agent-steps (divide by ``agent_steps`` for the mean).
     """
-    env, wm, n = trainer.eval_env, trainer.wm, trainer.spec.num_agents
+    n = trainer.spec.num_agents
+    order = None if order is None else jnp.asarray(order)
+
+    def emit(state, acts, info):
+        return {"success": state.info["success"],
+                "summed": {"return": state.reward, "iterations": jnp.sum(info.iterations)}}
 
     def episode(params, key):
-        k_reset, k_plan = jax.random.split(key)
-        state = env.reset(jax.random.key_data(k_reset))
-
-        def step(carry, k):
-            state, planner, alive, out = carry
-            acts, planner, info = plan(wm, pcfg, params, planner, state.obs, k,
-                                       discount=trainer.discount, train=False,
-                                       order=None if order is None else jnp.asarray(order))
-            state = env.step(state, acts)
-            out = {"return": out["return"] + alive * state.reward,
-                   "length": out["length"] + alive,
-                   "success": jnp.maximum(out["success"], alive * state.info["success"]),
-                   "iterations": out["iterations"] + alive * jnp.sum(info.iterations),
-                   "agent_steps": out["agent_steps"] + alive * n}
-            alive = alive * (1.0 - jnp.maximum(state.done, state.truncated))
-            return (state, planner, alive, out), None
-
-        zeros = {k: jnp.zeros(()) for k in ("return", "length", "success", "iterations",
-                                            "agent_steps")}
-        carry = (state, init_planner_state(wm, pcfg), jnp.ones(()), zeros)
-        keys = jax.random.split(k_plan, trainer.spec.episode_length)
-        (_, _, _, out), _ = jax.lax.scan(step, carry, keys)
-        return out
+        _, steps = planner_episode(trainer.eval_env, trainer.wm, pcfg, params, key,
+                                   length=trainer.spec.episode_length,
+                                   discount=trainer.discount, emit=emit, order=order)
+        alive = steps["alive"]
+        length = jnp.sum(alive)
+        return dict(episode_sums(steps["summed"], alive), length=length,
+                    success=episode_success(steps["success"], alive), agent_steps=length * n)
 
     return jax.jit(lambda params, key: jax.vmap(episode, in_axes=(None, 0))(
         params, jax.random.split(key, episodes)))

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from seqwm_jax import checkpoint
-from seqwm_jax.planner import init_planner_state, plan
+from seqwm_jax.evaluation import planner_episode
 from seqwm_jax.train import Trainer, load_config
 
 
@@ -61,32 +61,22 @@ def team_params(trainer: Trainer, run_dir: str, seed_index: int,
 
 def record(trainer: Trainer, params: Any, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
     """Runs ``episodes`` evaluation episodes; returns the per-step arrays (module docstring)."""
-    cfg, env, wm = trainer.cfg, trainer.eval_env, trainer.wm
+    cfg = trainer.cfg
 
     def snapshot(state) -> dict[str, jax.Array]:
         d = state.data
         return {"qpos": d.qpos, "qvel": d.qvel, "mocap_pos": d.mocap_pos,
                 "mocap_quat": d.mocap_quat, "obs": state.obs}
 
+    def emit(state, acts, info) -> dict[str, jax.Array]:
+        return {**snapshot(state), "actions": acts, "reward": state.reward, "done": state.done,
+                "truncated": state.truncated, "success": state.info["success"]}
+
     def episode(params: Any, k: jax.Array) -> dict[str, jax.Array]:
-        k_reset, k_plan = jax.random.split(k)
-        state = env.reset(jax.random.key_data(k_reset))
-
-        def step(carry, kk):
-            state, planner, alive = carry
-            acts, planner, _ = plan(wm, cfg.planner, params, planner, state.obs, kk,
-                                    discount=trainer.discount, train=False)
-            state = env.step(state, acts)
-            out = {**snapshot(state), "actions": acts, "reward": state.reward,
-                   "done": state.done, "truncated": state.truncated,
-                   "success": state.info["success"], "alive": alive}
-            alive = alive * (1.0 - jnp.maximum(state.done, state.truncated))
-            return (state, planner, alive), out
-
-        carry = (state, init_planner_state(wm, cfg.planner), jnp.ones(()))
-        keys = jax.random.split(k_plan, trainer.spec.episode_length)
-        _, steps = jax.lax.scan(step, carry, keys)
-        first = snapshot(state)
+        first, steps = planner_episode(trainer.eval_env, trainer.wm, cfg.planner, params, k,
+                                       length=trainer.spec.episode_length,
+                                       discount=trainer.discount, emit=emit)
+        first = snapshot(first)
         return {**steps, **{k: jnp.concatenate([first[k][None], steps[k]]) for k in first}}
 
     precision = getattr(cfg.train, "matmul_precision", "default")

@@ -39,6 +39,7 @@ from seqwm_jax.config import (
     env_overrides,
     preset,
 )
+from seqwm_jax.evaluation import episode_success, episode_sums, planner_episode
 from seqwm_jax.planner import PlannerState, init_planner_state, plan, reset_planner_state
 from seqwm_jax.world_model import EnvSpec, WorldModel
 
@@ -312,33 +313,21 @@ class Trainer:
         """Planner-mean-action episodes in fixed agent order: success rate, return, length,
         and the per-episode sum of every env metric (``eval/terms/<name>``), means over the
         ``eval_episodes`` episodes."""
-        n_eval, env = self.cfg.train.eval_episodes, self.eval_env
-        k_reset, k_plan = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.key_data(jax.random.split(k_reset, n_eval)))
-        planner = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_eval, *x.shape)),
-                               init_planner_state(self.wm, self.cfg.planner))
+        def emit(state, acts, info):
+            summed = {"return": state.reward, **{f"terms/{k}": v for k, v in state.metrics.items()}}
+            return {"success": state.info["success"], "summed": summed}
 
-        def step(carry, k):
-            state, planner, alive, sums, success = carry
-            acts, planner, _ = jax.vmap(
-                lambda s, o, kk: plan(self.wm, self.cfg.planner, params, s, o, kk,
-                                      discount=self.discount, train=False)
-            )(planner, state.obs, jax.random.split(k, n_eval))
-            state = jax.vmap(env.step)(state, acts)
-            values = dict(state.metrics, **{"return": state.reward, "length": jnp.ones(n_eval)})
-            sums = {k: v + alive * values[k] for k, v in sums.items()}
-            success = jnp.maximum(success, alive * state.info["success"])
-            alive = alive * (1.0 - jnp.maximum(state.done, state.truncated))
-            return (state, planner, alive, sums, success), None
+        def episode(k):
+            return planner_episode(self.eval_env, self.wm, self.cfg.planner, params, k,
+                                   length=self.spec.episode_length, discount=self.discount,
+                                   emit=emit)[1]
 
-        zeros = jnp.zeros(n_eval)
-        sums = {k: zeros for k in ("return", "length", *state.metrics)}
-        keys = jax.random.split(k_plan, self.spec.episode_length)
-        (_, _, _, sums, success), _ = jax.lax.scan(
-            step, (state, planner, jnp.ones(n_eval), sums, zeros), keys)
-        out = {"eval/success": success.mean(), "eval/return": sums.pop("return").mean(),
-               "eval/length": sums.pop("length").mean()}
-        return dict(out, **{f"eval/terms/{k}": v.mean() for k, v in sorted(sums.items())})
+        steps = jax.vmap(episode)(jax.random.split(key, self.cfg.train.eval_episodes))
+        alive = steps["alive"]
+        sums = episode_sums(steps["summed"], alive)
+        out = {"eval/success": episode_success(steps["success"], alive).mean(),
+               "eval/return": sums.pop("return").mean(), "eval/length": alive.sum(-1).mean()}
+        return dict(out, **{f"eval/{k}": v.mean() for k, v in sorted(sums.items())})
 
 
 # ---------------------------------------------------------------------- host side

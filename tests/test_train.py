@@ -147,3 +147,36 @@ def test_a_time_limited_job_stops_evaluated_and_checkpointed(cfg, trainer):
     rows = read_csv(os.path.join(result["run_dir"], "seed0", "eval.csv"))
     assert [r["env_steps"] for r in rows] == [result["env_steps"]]
     assert checkpoint.latest_step(result["run_dir"]) == result["env_steps"]
+
+
+def test_evaluation_and_planner_sweep_play_the_same_episodes(cfg, trainer):
+    # One episode loop (seqwm_jax.evaluation) serves the trainer, planner_sweep and rollout
+    # (MJX states only): the same parameters and key give the same episodes.
+    from experiments.planner_sweep import make_evaluation
+
+    params = jax.tree.map(lambda x: x[0], trainer.init(jax.random.key(1)).agent.params)
+    key, n = jax.random.key(7), cfg.train.eval_episodes
+    summary = jax.jit(trainer._evaluate)(params, key)
+    sweep = make_evaluation(trainer, cfg.planner, n)(params, key)
+    np.testing.assert_allclose(float(summary["eval/return"]), float(np.mean(sweep["return"])),
+                               rtol=1e-5)
+    assert float(summary["eval/success"]) == float(np.mean(sweep["success"]))
+    assert float(summary["eval/length"]) == trainer.spec.episode_length
+    np.testing.assert_array_equal(sweep["length"], trainer.spec.episode_length)
+    np.testing.assert_array_equal(sweep["agent_steps"],
+                                  trainer.spec.episode_length * trainer.spec.num_agents)
+
+
+def test_an_episode_ends_at_its_first_truncated_step(trainer):
+    # Scanning past the env's 25 steps: the steps after the truncation are not the episode's.
+    from seqwm_jax.evaluation import episode_sums, planner_episode
+
+    params = jax.tree.map(lambda x: x[0], trainer.init(jax.random.key(1)).agent.params)
+    length = trainer.spec.episode_length + 5
+    _, steps = jax.jit(lambda p, k: planner_episode(
+        trainer.eval_env, trainer.wm, trainer.cfg.planner, p, k, length=length,
+        discount=trainer.discount, emit=lambda s, a, i: {"one": jnp.ones(())}))(
+            params, jax.random.key(3))
+    alive = np.asarray(steps["alive"])
+    np.testing.assert_array_equal(alive, [1.0] * (length - 5) + [0.0] * 5)
+    assert float(episode_sums({"one": steps["one"]}, steps["alive"])["one"]) == length - 5
