@@ -9,7 +9,11 @@ however, keeps the git-ignored ``runs/`` between calls. So each call of this scr
    skipped;
 2. runs the jobs as concurrent processes that share the GPU (``XLA_PYTHON_CLIENT_PREALLOCATE=
    false``: each takes the memory it needs instead of 75% of the card), every one with
-   ``--train.time-limit-s`` so that it checkpoints and evaluates before the call ends;
+   ``--train.time-limit-s`` so that it checkpoints and evaluates before the call ends.
+   Side by side they overlap their compilations (CPU) but not their GPU work: on one H100,
+   three Gate-sized jobs together collected 623 env steps/s, no more than one 3-seed job
+   alone (740 on an H200), and six (16 seed-runs, ~12.5 GB each) ran out of its 80 GB. Name
+   the jobs that matter most, two or three per call;
 3. every ``--pack-every`` seconds, and at the end, packs what must come back (CSVs, configs,
    logs, learning curves, JSON records, rollouts; never checkpoints nor the compile cache) into
    ``OUT/results.tgz``, so a call cut off mid-way still returns its curves;
@@ -60,11 +64,13 @@ JOBS = {
     "gate5": Job("gate5", 1_000_000, num_seeds=1),
 }
 
-COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "10240",
+COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "20480",
           "--train.checkpoint-every", "1000000")
 """Options of every new job: a 300k buffer per seed (three seeds of the default 1M would not
-share one card with five other jobs), an evaluation every 8 training iterations of 128 envs,
-and checkpoints only where a job stops (it always checkpoints then)."""
+share one card with other jobs), an evaluation every 16 training iterations of 128 envs (on
+the H100 of 2026-12-15 an evaluation of 3 seeds × 32 episodes took ~52 s while three jobs
+shared the card, as long as ~3 training iterations: every 8 iterations it took a quarter of
+the wall-clock), and checkpoints only where a job stops (it always checkpoints then)."""
 
 PACKED = ("*.csv", "*.json", "*.png", "*.npz", "*.log")
 """What comes back from a call: small files only (checkpoints stay on the machine)."""

@@ -52,27 +52,41 @@ def collect(trainer: Trainer, key: jax.Array, steps: int) -> replay.ReplayBuffer
     return jax.tree.map(lambda x: x[0], ts.buffer)  # the only seed
 
 
-def prediction_errors(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Array,
-                      key: jax.Array) -> dict[str, jax.Array]:
-    """Open-loop errors of every agent over the batch's horizon, indexed by its position in
-    ``order``: ``reward`` and ``dynamics``, each (n, H) means over the batch."""
+def open_loop_predictions(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Array,
+                          key: jax.Array) -> dict[str, jax.Array]:
+    """Every agent's open-loop predictions along the batch's executed actions, with the
+    messages its predecessors would broadcast (``order``), indexed by position in ``order``:
+    ``latent`` ẑ (n, H+1, B, d_z), ``reward`` R̂ (n, H, B) and ``q`` Q(ẑ_0, a_0, e_0) (n, B)."""
     horizon = batch.action.shape[0]
-    # Only the rollout messages are measured: one-step policy times keep every index in range.
+    # Only the rollout messages are used: one-step policy times keep every index in range.
     ucfg = dataclasses.replace(ucfg, horizon=horizon, n_step=1, comm_drop_prob=0.0)
     msgs = build_messages(wm, ucfg, params, batch, order, key)
 
-    def agent_errors(agent):
+    def agent_predictions(agent):
         p = agent_params(params, agent)
         visible = visible_slots(wm, order, agent)
         e = message.as_input(message.keep(msgs.rollout,
                                           jnp.broadcast_to(visible, msgs.rollout.mask.shape)))
-        obs, act = batch.obs[:, :, agent], batch.action[:, :, agent]
-        zs = rollout(wm, p, obs[0], act, e)  # (H+1, B, d)
-        dyn = jnp.mean((zs[1:] - wm.encode(p, obs[1:])) ** 2, axis=(1, 2))
-        r_hat = wm.to_scalar(wm.reward(p, zs[:-1], act, e))  # (H, B)
-        return {"reward": jnp.mean(jnp.abs(r_hat - batch.reward), axis=1), "dynamics": dyn}
+        act = batch.action[:, :, agent]
+        zs = rollout(wm, p, batch.obs[0, :, agent], act, e)  # (H+1, B, d)
+        return {"latent": zs, "reward": wm.to_scalar(wm.reward(p, zs[:-1], act, e)),
+                "q": wm.q_value(p["critic"], zs[0], act[0], e[0], key)}
 
-    return jax.vmap(agent_errors)(order)  # row k: the agent at position k
+    return jax.vmap(agent_predictions)(order)  # row k: the agent at position k
+
+
+def prediction_errors(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Array,
+                      key: jax.Array) -> dict[str, jax.Array]:
+    """Open-loop errors of every agent over the batch's horizon, indexed by its position in
+    ``order``: ``reward`` and ``dynamics``, each (n, H) means over the batch."""
+    pred = open_loop_predictions(wm, ucfg, params, batch, order, key)
+
+    def dynamics_error(agent, zs):
+        encoded = wm.encode(agent_params(params, agent), batch.obs[1:, :, agent])
+        return jnp.mean((zs[1:] - encoded) ** 2, axis=(1, 2))
+
+    return {"reward": jnp.mean(jnp.abs(pred["reward"] - batch.reward), axis=2),
+            "dynamics": jax.vmap(dynamics_error)(order, pred["latent"])}
 
 
 def train_and_measure(cfg, spec, train_buffer, test_buffer, updates: int, eval_horizon: int,

@@ -347,6 +347,20 @@ def _sequence_values(model: _AgentModel, actions: jax.Array, discount: jax.Array
     return ret + disc * model.q(z, a_term)
 
 
+def sequence_values(wm: Any, p: Params, obs: jax.Array, msg: Message, actions: jax.Array,
+                    discount: Any, key: jax.Array) -> jax.Array:
+    """What MPPI maximises (Eq. 6) for one agent's candidate plans ``actions (N, H, A)``:
+    ``-> (N,)``, given its parameters ``p`` (no agent axis), observation ``obs (O,)`` and
+    message trajectory ``msg`` (latent (H+1, n, d_z), action (H+1, n, A), mask (H+1, n);
+    ``message.empty(n, d_z, A, (H + 1,))`` for the first agent in sequential order).
+
+    For diagnosis: score plans the planner did not choose (``experiments/probe_actions.py``).
+    """
+    k_model, k_value = jax.random.split(key)
+    model = _agent_model(wm, p, obs, as_input(msg), k_model)
+    return _sequence_values(model, actions, discount, k_value)
+
+
 def _actor_rollouts(model: _AgentModel, num: int, horizon: int, key: jax.Array) -> jax.Array:
     """``num`` action sequences ``(num, H, A)`` sampled from π^i along its own latent rollout.
 

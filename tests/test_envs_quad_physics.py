@@ -238,3 +238,25 @@ def test_flee_law():
     np.testing.assert_allclose(v, [0.2, 0.0], atol=1e-6)  # 0.2 * rel / |rel|^2.8 at 1 m
     v = flee_velocity(sheep, jnp.array([[2.95, 0.0], [3.0, 0.05]]), cfg)
     np.testing.assert_allclose(jnp.linalg.norm(v), cfg.sheep_max_speed, rtol=1e-5)
+
+
+def test_probe_go_controller_reads_the_observation_and_passes_the_gate(gate):
+    # experiments/probe_actions.py's "go" branch steers from Gate's ego-centric observation
+    # alone: a yawed robot in line with the opening drives through without touching a wall.
+    from experiments.probe_actions import _point, go_command, pick_agent
+
+    env, reset, step = gate
+    cfg, n = env.config, env.config.n_agents
+    s = reset(jax.random.PRNGKey(0))
+    gate_y = float(s.info["gate_y"])
+    s = _with_poses(env, s, [[2.6, gate_y + 0.1, 0.6], [1.0, gate_y + 1.2, 0.0]][:n])
+    s = step(s, jnp.zeros((n, 3)))
+    assert int(pick_agent(s.obs, n)) == 0
+    wall = 0.0
+    for _ in range(40):
+        through = float(s.obs[0, -n]) > 0
+        target = _point(s.obs, n, 3 if through else 4)[0]
+        s = step(s, jnp.zeros((n, 3)).at[0].set(go_command(target)))
+        wall += float(s.metrics["wall_contacts"])
+    pose = np.array(env.robots.pose(s.data))
+    assert pose[0, 0] > cfg.pass_x and wall == 0.0, (pose, wall)

@@ -343,3 +343,19 @@ def test_shape_errors_name_the_problem(team):
     with pytest.raises(ValueError, match=r"single PRNG key"):
         plan(WM, CFG, team, st, jnp.zeros((2, 6)), jax.random.split(key, 2), 0.99)
     assert isinstance(st, PlannerState)
+
+
+def test_sequence_values_is_the_objective_mppi_maximises():
+    # Bowl: the target sequence scores 0; a constant offset δ costs scale·|δ|² per step,
+    # discounted from the second step on (Eq. 6 with Q = 0).
+    from seqwm_jax.message import empty
+    from seqwm_jax.planner import sequence_values
+
+    wm, params, obs = bowl()
+    p = jax.tree.map(lambda x: x[0], params)
+    msg = empty(3, wm.cfg.latent_dim, A, (H + 1,))
+    target = jnp.asarray(TARGET)
+    plans = jnp.stack([target, target + 0.1, target - 0.2])
+    values = sequence_values(wm, p, obs[0], msg, plans, 0.9, jax.random.key(0))
+    per_step = -wm.scale * np.array([0.0, 2 * 0.1**2, 2 * 0.2**2])
+    np.testing.assert_allclose(np.asarray(values), per_step * (1 + 0.9 + 0.81), rtol=1e-5)

@@ -167,16 +167,27 @@ def test_evaluation_and_planner_sweep_play_the_same_episodes(cfg, trainer):
                                   trainer.spec.episode_length * trainer.spec.num_agents)
 
 
-def test_an_episode_ends_at_its_first_truncated_step(trainer):
+def test_an_episode_ends_at_its_first_truncated_step_and_overrides_are_executed(trainer):
     # Scanning past the env's 25 steps: the steps after the truncation are not the episode's.
-    from seqwm_jax.evaluation import episode_sums, planner_episode
+    # A branch that overrides the plan with zero velocities keeps the toy agents in place.
+    from seqwm_jax.evaluation import episode_sums, play, start
 
     params = jax.tree.map(lambda x: x[0], trainer.init(jax.random.key(1)).agent.params)
+    env, wm, pcfg = trainer.eval_env, trainer.wm, trainer.cfg.planner
     length = trainer.spec.episode_length + 5
-    _, steps = jax.jit(lambda p, k: planner_episode(
-        trainer.eval_env, trainer.wm, trainer.cfg.planner, p, k, length=length,
-        discount=trainer.discount, emit=lambda s, a, i: {"one": jnp.ones(())}))(
-            params, jax.random.key(3))
+
+    @jax.jit
+    def run(p, k):
+        carry, keys = start(env, wm, pcfg, k, length)
+        emit = lambda s, a, i: {"one": jnp.ones(()), "distance": s.metrics["distance"]}  # noqa: E731
+        _, steps = play(env, wm, pcfg, p, carry, keys, discount=trainer.discount, emit=emit)
+        _, still = play(env, wm, pcfg, p, carry, keys, discount=trainer.discount, emit=emit,
+                        override=lambda s, a: jnp.zeros_like(a))
+        return steps, still
+
+    steps, still = run(params, jax.random.key(3))
     alive = np.asarray(steps["alive"])
     np.testing.assert_array_equal(alive, [1.0] * (length - 5) + [0.0] * 5)
     assert float(episode_sums({"one": steps["one"]}, steps["alive"])["one"]) == length - 5
+    np.testing.assert_allclose(np.asarray(still["distance"]), float(still["distance"][0]))
+    assert np.ptp(np.asarray(steps["distance"][:length - 5])) > 1e-3  # the plan does move
