@@ -136,10 +136,10 @@ def objective(trainer: Trainer, params: Any, out: dict[str, Any], key: jax.Array
                                                    kk))(jax.random.split(k, keys)).mean(0)
 
     firsts = jnp.stack([out[b]["action"][:horizon, who] for b in ("planner", "go")])
-    v = np.asarray(value(firsts, key))
     g = np.linspace(-1.0, 1.0, grid)
     cmds = jnp.array([[[vx, vy, 0.0]] * horizon for vx in g for vy in g])
-    vals = np.asarray(value(cmds, key)).reshape(grid, grid)
+    v = np.asarray(value(jnp.concatenate([firsts, cmds]), key))  # one compile, same draws
+    vals = v[2:].reshape(grid, grid)
     i, j = np.unravel_index(np.argmax(vals), vals.shape)
     return {"planner": float(v[0]), "go": float(v[1]),
             "constant_commands": {"vx": g.tolist(), "vy": g.tolist(),
@@ -152,11 +152,12 @@ def summarize(trainer: Trainer, params: Any, out: dict[str, Any], key: jax.Array
     gamma, horizon = trainer.discount, trainer.cfg.planner.horizon
     report = {"agent": int(out["agent"]), "discount": float(gamma), "branches": {},
               "objective": objective(trainer, params, out, key)}
+    predict = jax.jit(predictions, static_argnums=0)  # both branches share one compile
     for name in ("planner", "go"):
         traj = out[name]
         alive = np.asarray(traj["alive"])
         r = np.asarray(traj["reward"]) * alive
-        pred = jax.device_get(predictions(trainer, params, out["obs_at"], traj, key))
+        pred = jax.device_get(predict(trainer, params, out["obs_at"], traj, key))
         report["branches"][name] = {
             "return": float(r.sum()),
             "discounted_return": float(np.sum(gamma ** np.arange(len(r)) * r)),

@@ -4,8 +4,9 @@ The trainer's evaluation, ``experiments/planner_sweep.py`` and ``experiments/rol
 play the same episode: reset, then ``length`` steps of the planner's mean action
 (``train=False``: no exploration noise) and one env step each. They differ only in what they
 keep of every step, so each passes an ``emit`` function; this module owns the loop and the
-``alive`` mask that ends an episode at its first ``done`` or ``truncated`` step (the env
-auto-resets after it, and the steps after it belong to the next episode).
+``alive`` mask that ends an episode at its first ``done`` or ``truncated`` step (the steps
+after it are not the episode's: an auto-resetting env has begun the next one, and one without
+auto-reset steps on past the end).
 """
 
 from __future__ import annotations
