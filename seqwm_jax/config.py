@@ -174,11 +174,16 @@ class PlannerConfig:
     use_cache: bool = True
     """On a lost message use the predecessor's cached trajectory shifted by one step
     (communication cache, §4.2); False leaves the slot empty."""
+    value_optimism: float = 0.0
+    """kappa >= 0: while collecting training data, the terminal value is the mean of the two
+    critic heads plus kappa times half their disagreement (1: the larger head), an optimism
+    bonus where the heads have not yet agreed; evaluation always uses kappa = 0. 0 is the
+    paper's planner (docs/RESULTS.md: an exploration arm for Gate's value trap)."""
 
     def __post_init__(self) -> None:
         _positive(self, "horizon", "iterations", "num_samples", "num_elites", "temperature",
                   "min_std", "max_std")
-        _non_negative(self, "num_pi_trajs")
+        _non_negative(self, "num_pi_trajs", "value_optimism")
         if self.num_elites > self.num_samples + self.num_pi_trajs:
             raise ValueError(
                 f"PlannerConfig.num_elites ({self.num_elites}) must be <= num_samples + "

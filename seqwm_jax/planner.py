@@ -201,8 +201,8 @@ def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
     """Through the public WorldModel methods with the full message input (any compatible
     object; also the reference the folded model is tested against). ``e``: (H+1, msg).
 
-    With a ``Q`` method (all heads) the terminal value averages the planner's two heads
-    (:func:`_two_heads`), the same as the folded model; otherwise ``q_value(key)``.
+    With a ``Q`` method (all heads) ``q`` returns the planner's two heads (:func:`_two_heads`),
+    the same as the folded model; otherwise ``q_value(key)`` twice.
     """
     z0 = wm.encode(p, obs)
 
@@ -217,10 +217,11 @@ def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
         heads = _two_heads(key, wm.cfg.num_q)
 
         def q(z, a):
-            return jnp.mean(wm.to_scalar(wm.Q(p["critic"], z, a, e[-1])[heads]), axis=0)
-    else:
+            return wm.to_scalar(wm.Q(p["critic"], z, a, e[-1])[heads])
+    else:  # a single value: the two "heads" agree
         def q(z, a):
-            return wm.q_value(p["critic"], z, a, e[-1], key, reduce="avg")
+            v = wm.q_value(p["critic"], z, a, e[-1], key, reduce="avg")
+            return jnp.stack([v, v])
 
     return _AgentModel(z0, e, lambda a: step(e[0], z0, a), step, pi, q)
 
@@ -305,7 +306,7 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     two_heads = wm._critic.clone(num=2)  # noqa: SLF001 - the Ensemble definition, 2 members
 
     def q(z, a):
-        return jnp.mean(wm.to_scalar(two_heads.apply({"params": critic}, concat(z, a))), axis=0)
+        return wm.to_scalar(two_heads.apply({"params": critic}, concat(z, a)))
 
     return _AgentModel(z0, ctx, first_step, step, pi, q)
 
@@ -326,9 +327,20 @@ def _tree_slice(tree: Any, lo: int, hi: int) -> Any:
     return jax.tree.map(lambda x: x[lo:hi], tree)
 
 
+def optimistic_value(q_pair: jax.Array, optimism: float) -> jax.Array:
+    """Terminal value from two critic heads ``(2, ...)``: their mean plus ``optimism`` times
+    half their disagreement, ``-> (...)``. 0 is TD-MPC2's average (the paper's planner); 1 is
+    the larger head, the optimistic mirror of the TD target's min."""
+    mean = jnp.mean(q_pair, axis=0)
+    if optimism == 0.0:
+        return mean
+    return mean + optimism * 0.5 * jnp.abs(q_pair[0] - q_pair[1])
+
+
 def _sequence_values(model: _AgentModel, actions: jax.Array, discount: jax.Array,
-                     key: jax.Array) -> jax.Array:
-    """Eq. 6 for ``actions (N, H, A)``: ``Σ_h γ^h R̂(ẑ_h, a_h, e_h) + γ^H Q̂(ẑ_H, π(ẑ_H), e_H)``.
+                     key: jax.Array, optimism: float = 0.0) -> jax.Array:
+    """Eq. 6 for ``actions (N, H, A)``: ``Σ_h γ^h R̂(ẑ_h, a_h, e_h) + γ^H Q̂(ẑ_H, π(ẑ_H), e_H)``,
+    with Q̂ from :func:`optimistic_value`.
 
     All N samples go through each layer as one matmul; the horizon is a ``lax.scan``.
     """
@@ -344,21 +356,22 @@ def _sequence_values(model: _AgentModel, actions: jax.Array, discount: jax.Array
     xs = (_tree_slice(model.ctx, 1, horizon), jnp.swapaxes(actions[:, 1:], 0, 1))
     (z, ret, disc), _ = jax.lax.scan(body, (z, r0, discount), xs, unroll=_UNROLL_H)
     a_term, _ = model.pi(_tree_at(model.ctx, horizon), z, key)
-    return ret + disc * model.q(z, a_term)
+    return ret + disc * optimistic_value(model.q(z, a_term), optimism)
 
 
 def sequence_values(wm: Any, p: Params, obs: jax.Array, msg: Message, actions: jax.Array,
-                    discount: Any, key: jax.Array) -> jax.Array:
+                    discount: Any, key: jax.Array, optimism: float = 0.0) -> jax.Array:
     """What MPPI maximises (Eq. 6) for one agent's candidate plans ``actions (N, H, A)``:
     ``-> (N,)``, given its parameters ``p`` (no agent axis), observation ``obs (O,)`` and
     message trajectory ``msg`` (latent (H+1, n, d_z), action (H+1, n, A), mask (H+1, n);
-    ``message.empty(n, d_z, A, (H + 1,))`` for the first agent in sequential order).
+    ``message.empty(n, d_z, A, (H + 1,))`` for the first agent in sequential order);
+    ``optimism``: as ``PlannerConfig.value_optimism`` (:func:`optimistic_value`).
 
     For diagnosis: score plans the planner did not choose (``experiments/probe_actions.py``).
     """
     k_model, k_value = jax.random.split(key)
     model = _agent_model(wm, p, obs, as_input(msg), k_model)
-    return _sequence_values(model, actions, discount, k_value)
+    return _sequence_values(model, actions, discount, k_value, optimism)
 
 
 def _actor_rollouts(model: _AgentModel, num: int, horizon: int, key: jax.Array) -> jax.Array:
@@ -426,6 +439,7 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
     horizon, a_dim = prev_mean.shape
     k_model, k_actor, k_iter, k_exec, k_bcast = jax.random.split(key, 5)
     model = _agent_model(wm, p, obs, as_input(msg), k_model)
+    optimism = cfg.value_optimism if train else 0.0  # evaluation plans greedily
 
     if cfg.num_pi_trajs > 0:
         pi_actions = _actor_rollouts(model, cfg.num_pi_trajs, horizon, k_actor)
@@ -442,7 +456,8 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
         actions = jnp.clip(mean + std * noise[k], -1.0, 1.0)
         if cfg.num_pi_trajs > 0:
             actions = jnp.concatenate([actions, pi_actions], axis=0)
-        values = _sequence_values(model, actions, discount, value_keys[k])  # (N_p + N_a,)
+        values = _sequence_values(model, actions, discount, value_keys[k],
+                                  optimism)  # (N_p + N_a,)
         values = jnp.nan_to_num(values, nan=-jnp.inf)  # a NaN sample never becomes an elite
         elite_values, idx = jax.lax.top_k(values, cfg.num_elites)
         elites = actions[idx]                                          # (M, H, A)

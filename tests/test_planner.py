@@ -359,3 +359,32 @@ def test_sequence_values_is_the_objective_mppi_maximises():
     values = sequence_values(wm, p, obs[0], msg, plans, 0.9, jax.random.key(0))
     per_step = -wm.scale * np.array([0.0, 2 * 0.1**2, 2 * 0.2**2])
     np.testing.assert_allclose(np.asarray(values), per_step * (1 + 0.9 + 0.81), rtol=1e-5)
+
+
+def test_value_optimism_adds_half_the_head_disagreement_and_only_in_training(team):
+    from seqwm_jax.message import empty
+    from seqwm_jax.planner import optimistic_value, sequence_values
+
+    pair = jnp.array([[1.0, -2.0], [3.0, -1.0]])
+    np.testing.assert_allclose(optimistic_value(pair, 0.0), [2.0, -1.5])
+    np.testing.assert_allclose(optimistic_value(pair, 1.0), [3.0, -1.0])  # the larger head
+
+    p = jax.tree.map(lambda x: x[0], team)
+    msg = empty(2, WM.cfg.latent_dim, A, (H + 1,))
+    acts = jax.random.uniform(jax.random.key(3), (16, H, A), minval=-1, maxval=1)
+    obs, key = jax.random.normal(jax.random.key(4), (6,)), jax.random.key(5)
+    v0, v1, v2 = (sequence_values(WM, p, obs, msg, acts, 0.9, key, optimism=k)
+                  for k in (0.0, 1.0, 2.0))
+    bonus = np.asarray(v1 - v0)
+    assert bonus.min() >= -1e-6 and bonus.max() > 1e-4  # the random heads disagree
+    np.testing.assert_allclose(v2 - v0, 2 * bonus, atol=1e-5)
+
+    optimistic = dataclasses.replace(CFG, value_optimism=1.0)
+    st = init_planner_state(WM, CFG)
+    o = jnp.zeros((2, 6))
+    greedy = plan(WM, CFG, team, st, o, key, 0.99)[0]
+    np.testing.assert_array_equal(plan(WM, optimistic, team, st, o, key, 0.99)[0], greedy)
+    explored = plan(WM, optimistic, team, st, o, key, 0.99, train=True)[0]
+    assert not np.allclose(explored, plan(WM, CFG, team, st, o, key, 0.99, train=True)[0])
+    with pytest.raises(ValueError, match="value_optimism"):
+        dataclasses.replace(CFG, value_optimism=-0.5)
