@@ -12,6 +12,11 @@ every variant) beside it, so a faster precision that learns worse shows.
     python -m experiments.bench.train --preset default --task gate --seeds 1 3 \
         --precisions default BF16_BF16_F32
     python -m experiments.bench.train --preset smoke        # CPU check
+    python -m experiments.bench.train --preset default --profile /tmp/trace   # + kernel profile
+
+``--profile DIR`` also traces ``--repeats`` pretraining and training iterations of the first
+variant and adds their kernel statistics (``experiments.bench.trace``: kernels, busy time and
+span per iteration and per update, the costliest kernels) to its row.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from experiments.bench.trace import latest_trace, summarise
 from seqwm_jax.config import preset
 from seqwm_jax.train import PRETRAIN, SEED, TRAIN, Trainer
 
@@ -43,7 +49,22 @@ def _median_s(trainer: Trainer, ts, phase: int, repeats: int):
     return ts, statistics.median(times), metrics
 
 
-def bench_variant(cfg, repeats: int) -> dict:
+def _profile(trainer: Trainer, ts, phase: int, repeats: int, directory: str):
+    """(state, kernel statistics) of ``repeats`` traced iterations of ``phase`` (after
+    warm-up; the state is donated to each iteration, so the newest one is returned)."""
+    ts, metrics = trainer.iteration(ts, jnp.int32(phase))
+    jax.block_until_ready(metrics)
+    with jax.profiler.trace(directory):
+        for _ in range(repeats):
+            ts, metrics = trainer.iteration(ts, jnp.int32(phase))
+            jax.block_until_ready(metrics)
+    summary = summarise(latest_trace(directory), calls=repeats)
+    if summary.get("kernels_per_call"):
+        summary["kernels_per_update"] = summary["kernels_per_call"] / trainer.num_updates
+    return ts, summary
+
+
+def bench_variant(cfg, repeats: int, profile_dir: str | None = None) -> dict:
     tc = cfg.train
     trainer = Trainer(cfg)
     start = time.perf_counter()
@@ -53,10 +74,16 @@ def bench_variant(cfg, repeats: int) -> dict:
     jax.block_until_ready(ts.env_steps)
     first_s = time.perf_counter() - start  # init + compile + seeding
     ts, t_updates, metrics = _median_s(trainer, ts, PRETRAIN, repeats)
-    _, t_train, _ = _median_s(trainer, ts, TRAIN, repeats)
+    ts, t_train, _ = _median_s(trainer, ts, TRAIN, repeats)
     steps = tc.num_envs * tc.steps_per_iter * tc.num_seeds
     t_collect = max(t_train - t_updates, 1e-9)
-    return {"num_seeds": tc.num_seeds, "precision": tc.matmul_precision,
+    profile = {}
+    if profile_dir is not None:
+        for name, phase in (("pretrain", PRETRAIN), ("train", TRAIN)):
+            ts, profile[name] = _profile(trainer, ts, phase, repeats,
+                                         os.path.join(profile_dir, name))
+        profile = {"profile": profile}
+    return {**profile, "num_seeds": tc.num_seeds, "precision": tc.matmul_precision,
             "num_envs": tc.num_envs, "steps_per_iter": tc.steps_per_iter,
             "batch_size": cfg.update.batch_size, "horizon": cfg.update.horizon,
             "updates_per_iteration": trainer.num_updates, "first_call_s": first_s,
@@ -81,6 +108,8 @@ def main() -> None:
     parser.add_argument("--precisions", nargs="+", default=["default"],
                         help="TrainConfig.matmul_precision values")
     parser.add_argument("--out", default="experiments/results/bench_train.json")
+    parser.add_argument("--profile", metavar="DIR",
+                        help="trace the first variant's iterations into DIR and summarise them")
     args = parser.parse_args()
     base = preset(args.preset, task=args.task)
     result = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
@@ -95,13 +124,17 @@ def main() -> None:
                                     "train.num_envs": n,
                                     "train.seed_steps": max(base.train.seed_steps,
                                                             n * base.train.steps_per_iter)})
-                r = bench_variant(cfg, args.repeats)
+                first = not result["variants"]
+                r = bench_variant(cfg, args.repeats, args.profile if first else None)
                 result["variants"].append(r)
                 print(f"seeds {seeds} {precision} envs {n}: {r['updates_per_s']:.1f} updates/s "
                       f"({r['seed_updates_per_s']:.1f} per seed-run), collection "
                       f"{r['collected_env_steps_per_s']:.0f} env steps/s, end to end "
                       f"{r['end_to_end_env_steps_per_s']:.0f}; first call "
                       f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
+                for phase, prof in r.get("profile", {}).items():
+                    brief = {k: v for k, v in prof.items() if k != "top"}
+                    print(f"  profile {phase}: {json.dumps(brief)}", flush=True)
                 with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
                     json.dump(result, f, indent=2)
 
