@@ -53,6 +53,8 @@ class Job:
     total_env_steps: int
     num_seeds: int = 3
     message_mode: str = "seq"
+    options: tuple[str, ...] = ()
+    """Further trainer options of a new run (e.g. an arm of a comparison)."""
 
 
 JOBS = {
@@ -62,6 +64,8 @@ JOBS = {
     "pushbox_dec": Job("pushbox", 3_000_000, message_mode="dec"),
     "shepherd": Job("shepherd", 1_000_000),
     "gate5": Job("gate5", 1_000_000, num_seeds=1),
+    "gate_nstep3": Job("gate", 1_000_000,
+                       options=("--update.n-step", "3", "--train.eval-every", "20480")),
 }
 
 COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "40960",
@@ -97,7 +101,8 @@ def job_command(name: str, job: Job, root: str, time_limit_s: float, preset: str
         cmd += ["--resume", run_dir]
     else:
         cmd += ["--task", job.task, "--preset", preset, "--train.num-seeds",
-                str(job.num_seeds), "--model.message-mode", job.message_mode, *COMMON]
+                str(job.num_seeds), "--model.message-mode", job.message_mode, *COMMON,
+                *job.options]
     cmd += ["--train.log-dir", log_dir, "--train.total-env-steps", str(job.total_env_steps),
             "--train.time-limit-s", f"{time_limit_s:.0f}"]
     return cmd, step
