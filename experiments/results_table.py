@@ -11,9 +11,11 @@ A third gives each seed's training-episode success over the last third of its ru
 the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` prints, per seed of one
 setting and per third of its run, the training episodes' reward terms and counters
 (``episode_terms/*``, logged since ``bacb026``): how each seed's return was made.
+``--arms LABEL=SETTING[,SETTING...] ...`` prints arms of a comparison (seeds of several
+settings pooled) at equal env steps ``--at``: mean eval success and the seeds below 0.5.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
-        [--train-steps 19200] [--terms SETTING]
+        [--train-steps 19200] [--terms SETTING] [--arms LABEL=SETTING,... ...] [--at STEP ...]
 """
 
 from __future__ import annotations
@@ -139,6 +141,34 @@ def late_table(groups: dict[str, Runs], threshold: float = 0.5) -> str:
     return "\n".join(lines)
 
 
+def parse_arm(text: str) -> tuple[str, list[str]]:
+    """``"LABEL=SETTING[,SETTING...]"`` -> (label, settings): seeds of several settings pooled."""
+    label, sep, settings = text.rpartition("=")  # a label may hold "=" (n=1)
+    if not sep or not label or not settings:
+        raise ValueError(f"--arms: {text!r} is not LABEL=SETTING[,SETTING...]")
+    return label, settings.split(",")
+
+
+def arms_table(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
+               steps: list[float], threshold: float = 0.5) -> str:
+    """Arms of a comparison at equal env steps: per arm (its settings' seeds pooled) and step,
+    the mean eval success and, in brackets, the seeds below ``threshold``."""
+    lines = ["| arm | settings | seeds | " + " | ".join(f"{s:,.0f}" for s in steps) + " |",
+             "| --- | --- | --- |" + " --- |" * len(steps)]
+    for label, names in arms:
+        missing = [n for n in names if n not in groups]
+        if missing:
+            raise ValueError(f"--arms {label}: no results for {missing}")
+        runs = [r for n in names for r in groups[n]]
+        cells = []
+        for step in steps:
+            at = [row["eval/success"] for r in runs for row in r if row["env_steps"] == step]
+            cells.append(f"{np.mean(at):.2f} ({sum(x < threshold for x in at)} of {len(at)})"
+                         if len(at) == len(runs) else "–")
+        lines.append(f"| {label} | {', '.join(names)} | {len(runs)} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
 def figures(groups: dict[str, Runs], out: str) -> None:
     import matplotlib
 
@@ -177,9 +207,16 @@ def main() -> None:
     parser.add_argument("--train-steps", type=float, default=19_200,
                         help="env step (per seed) up to which training episodes are compared")
     parser.add_argument("--terms", help="print this setting's reward-term table only")
+    parser.add_argument("--arms", nargs="+", metavar="LABEL=SETTING[,SETTING...]",
+                        help="print the comparison of these arms at --at env steps only")
+    parser.add_argument("--at", type=float, nargs="+",
+                        default=[12_000, 18_000, 24_000, 30_000, 36_000])
     args = parser.parse_args()
     if args.terms:
         print(terms_table(load_groups(args.results, "metrics.csv")[args.terms]))
+        return
+    if args.arms:
+        print(arms_table(load_groups(args.results), [parse_arm(a) for a in args.arms], args.at))
         return
     groups = load_groups(args.results)
     print(table(groups))

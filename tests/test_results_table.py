@@ -88,3 +88,19 @@ def test_terms_table_weights_each_window_by_its_episodes(tmp_path):
     table = rt.terms_table([rows], parts=3)
     assert "| seed | env steps | episodes | return | success | collision |" in table
     assert "| 0 | 200–300 | 2 | 9.00 | 1.00 | -1.00 |" in table
+
+
+def test_arms_table_pools_settings_and_counts_seeds_below_half(results, tmp_path):
+    _write(tmp_path / "other" / "seed0" / "eval.csv", [
+        {"env_steps": 100, "time_s": 5, "eval/success": 0.0, "eval/return": 0.0}])
+    groups = rt.load_groups(results)
+    arms = [rt.parse_arm("n=1=task_card,other"), rt.parse_arm("card=task_card")]
+    assert arms[0] == ("n=1", ["task_card", "other"])
+    lines = rt.arms_table(groups, arms, [100, 200]).splitlines()
+    # step 100: 0.2, 0.4, 0.6 and 0.0 -> mean 0.30, three below 0.5; "other" has no step 200
+    assert lines[2] == "| n=1 | task_card, other | 4 | 0.30 (3 of 4) | – |"
+    assert lines[3] == "| card | task_card | 3 | 0.40 (2 of 3) | 0.90 (0 of 3) |"
+    with pytest.raises(ValueError, match="LABEL=SETTING"):
+        rt.parse_arm("task_card")
+    with pytest.raises(ValueError, match="no results for"):
+        rt.arms_table(groups, [("x", ["missing"])], [100])
