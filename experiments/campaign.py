@@ -64,8 +64,8 @@ JOBS = {
     "pushbox_dec": Job("pushbox", 3_000_000, message_mode="dec"),
     "shepherd": Job("shepherd", 1_000_000),
     "gate5": Job("gate5", 1_000_000, num_seeds=1),
-    "gate_nstep3": Job("gate", 1_000_000,
-                       options=("--update.n-step", "3", "--train.eval-every", "20480")),
+    # The comparison arm of the default n_step = 20: the one-step targets of sessions 1-5.
+    "gate_n1": Job("gate", 1_000_000, options=("--update.n-step", "1")),
 }
 
 COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "40960",

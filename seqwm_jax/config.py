@@ -126,8 +126,10 @@ class UpdateConfig:
     """Polyak rate of the target critics."""
     discount: float | None = None
     """gamma; None derives it from the episode length as TD-MPC2 does."""
-    n_step: int = 1
-    """n of the n-step TD target (1 = one-step bootstrap); see docs/DECISIONS.md."""
+    n_step: int = 20
+    """n of the n-step TD target (paper Table 2: 20; 1 = TD-MPC2's one-step bootstrap); a
+    sampled window holds horizon + n_step - 1 transitions of one episode. docs/DECISIONS.md
+    gives the measured comparison behind the default."""
     comm_drop_prob: float = 0.0
     """Training-time probability of dropping each message slot (MAE-style masking)."""
     random_order: bool = True

@@ -152,6 +152,10 @@ class Trainer:
         self.discount = (cfg.update.discount if cfg.update.discount is not None
                          else discount_from_episode_length(self.spec.episode_length))
         self.window = cfg.update.horizon + cfg.update.n_step - 1
+        if self.window > self.spec.episode_length:  # no window would fit inside an episode
+            raise ValueError(
+                f"UpdateConfig.horizon + n_step - 1 = {self.window} transitions exceed the "
+                f"episode length {self.spec.episode_length}: lower UpdateConfig.n_step")
         self.rows = replay.buffer_rows(tc.buffer_size, tc.num_envs, tc.steps_per_iter)
         self.wm = WorldModel(cfg.model, self.spec)
         self.mesh = sharding.make_mesh(tc.devices)

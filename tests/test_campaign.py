@@ -38,6 +38,15 @@ def test_a_job_resumes_its_newest_checkpointed_run_and_starts_fresh_without_one(
     assert flag(cmd, "--train.log-dir") == os.path.join(root, "gate_dec")
 
 
+def test_a_jobs_options_reach_a_new_run_only(tmp_path):
+    root = str(tmp_path)
+    cmd, _ = job_command("gate_n1", JOBS["gate_n1"], root, 300)
+    assert cmd[cmd.index("--update.n-step") + 1] == "1"
+    _run(root, "gate_n1", "20261215-100000", 20_480)
+    cmd, _ = job_command("gate_n1", JOBS["gate_n1"], root, 300)
+    assert "--update.n-step" not in cmd  # a resumed run keeps its config.json
+
+
 def test_pack_returns_the_curves_but_neither_checkpoints_nor_the_compile_cache(tmp_path):
     root = os.path.join(str(tmp_path), "gpu")
     run_dir = _run(root, "shepherd", "20261215-100000", 10_240)

@@ -28,6 +28,9 @@ def cfg(tmp_path_factory):
     return preset("smoke", task="rendezvous").with_(**{
         "train.log_dir": log_dir, "train.total_env_steps": TOTAL, "train.eval_every": TOTAL,
         "train.checkpoint_every": TOTAL, "train.seed_steps": 800, "train.num_seeds": 2,
+        # The toy's 25-step episodes leave a 22-transition window (default n_step 20) only 4
+        # starts per episode; the learning check is calibrated with one-step targets.
+        "update.n_step": 1,
     })
 
 
@@ -191,3 +194,8 @@ def test_an_episode_ends_at_its_first_truncated_step_and_overrides_are_executed(
     assert float(episode_sums({"one": steps["one"]}, steps["alive"])["one"]) == length - 5
     np.testing.assert_allclose(np.asarray(still["distance"]), float(still["distance"][0]))
     assert np.ptp(np.asarray(steps["distance"][:length - 5])) > 1e-3  # the plan does move
+
+
+def test_a_window_longer_than_an_episode_is_rejected(cfg):
+    with pytest.raises(ValueError, match=r"horizon \+ n_step - 1 = 32 .* episode length 25"):
+        Trainer(cfg.with_(**{"update.n_step": 30}), lambda a: Rendezvous(auto_reset=a))
