@@ -232,8 +232,10 @@ class Trainer:
 
     def phase(self, ts_env_steps: int, ts_iteration: int) -> int:
         """Which phase the next iteration runs (host-side, from the counters)."""
-        seed_iters = math.ceil(self.cfg.train.seed_steps /
-                               (self.cfg.train.num_envs * self.cfg.train.steps_per_iter))
+        tc = self.cfg.train
+        # Seed at least one full window per env: before it, no sampled window is valid.
+        seed_iters = max(math.ceil(tc.seed_steps / (tc.num_envs * tc.steps_per_iter)),
+                         math.ceil(self.window / tc.steps_per_iter))
         if ts_iteration < seed_iters:
             return SEED
         if ts_iteration < seed_iters + self.pretrain_iters:

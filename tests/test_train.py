@@ -15,7 +15,7 @@ from toy_env import Rendezvous
 from seqwm_jax import checkpoint
 from seqwm_jax.config import preset
 from seqwm_jax.logger import read_csv
-from seqwm_jax.train import SEED, Trainer, train
+from seqwm_jax.train import PRETRAIN, SEED, Trainer, train
 
 # Both seeds are at 1.0 by 3,200 steps; at 2,400 seed 0 sat on the edge (0.25-0.62 success
 # under jax 0.10.1 and 0.10.2 numerics).
@@ -199,3 +199,10 @@ def test_an_episode_ends_at_its_first_truncated_step_and_overrides_are_executed(
 def test_a_window_longer_than_an_episode_is_rejected(cfg):
     with pytest.raises(ValueError, match=r"horizon \+ n_step - 1 = 32 .* episode length 25"):
         Trainer(cfg.with_(**{"update.n_step": 30}), lambda a: Rendezvous(auto_reset=a))
+
+
+def test_seeding_lasts_at_least_one_window_per_env(cfg):
+    no_seeding = Trainer(cfg.with_(**{"train.seed_steps": 0, "update.n_step": 20}),
+                         lambda a: Rendezvous(auto_reset=a))
+    assert no_seeding.window == 22  # horizon 3 + n_step 20 - 1, 10 steps per iteration
+    assert [no_seeding.phase(0, i) for i in range(4)] == [SEED, SEED, SEED, PRETRAIN]
