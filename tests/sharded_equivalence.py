@@ -30,7 +30,10 @@ def run(devices: int, seeds: int):
         "train.devices": devices, "train.num_seeds": seeds, "train.num_envs": 4,
         "train.steps_per_iter": 10,
         "update.batch_size": 32, "train.utd_ratio": 0.05, "planner.num_samples": 32,
-        "planner.num_elites": 8, "planner.iterations": 2})
+        "planner.num_elites": 8, "planner.iterations": 2,
+        # Two seeding iterations (20 steps per env) must hold a full window: n_step 20's
+        # 22-transition window would leave the sampler no valid start.
+        "update.n_step": 1})
     trainer = Trainer(cfg, lambda auto_reset: Rendezvous(auto_reset=auto_reset))
     ts = trainer.init(jax.random.key(0))
     for phase in (SEED, SEED, PRETRAIN, TRAIN):
