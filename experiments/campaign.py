@@ -74,9 +74,9 @@ COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "40960",
 share one card with other jobs), an evaluation every 32 training iterations of 128 envs (on
 the H100 of 2026-12-15 an evaluation of 3 seeds × 32 episodes took ~52 s while three jobs
 shared the card, as long as ~3 training iterations: every 8 iterations it took a quarter of
-the wall-clock; a job alone on the card evaluates in ~17 s against ~5 s per iteration, so every
-32 iterations keeps evaluation under a tenth), and checkpoints only where a job stops (it
-always checkpoints then)."""
+the wall-clock; alone on the card one would take about a third of that, ~17 s, against the
+5.2 s of a 3-seed iteration on an H200, so every 32 iterations keeps evaluation near a
+tenth), and checkpoints only where a job stops (it always checkpoints then)."""
 
 PACKED = ("*.csv", "*.json", "*.png", "*.npz", "*.log")
 """What comes back from a call: small files only (checkpoints stay on the machine)."""

@@ -156,6 +156,9 @@ class Trainer:
             raise ValueError(
                 f"UpdateConfig.horizon + n_step - 1 = {self.window} transitions exceed the "
                 f"episode length {self.spec.episode_length}: lower UpdateConfig.n_step")
+        # Seed at least one full window per env: before it, no sampled window is valid.
+        self.seed_iters = max(math.ceil(tc.seed_steps / (tc.num_envs * tc.steps_per_iter)),
+                              math.ceil(self.window / tc.steps_per_iter))
         self.rows = replay.buffer_rows(tc.buffer_size, tc.num_envs, tc.steps_per_iter)
         self.wm = WorldModel(cfg.model, self.spec)
         self.mesh = sharding.make_mesh(tc.devices)
@@ -232,13 +235,9 @@ class Trainer:
 
     def phase(self, ts_env_steps: int, ts_iteration: int) -> int:
         """Which phase the next iteration runs (host-side, from the counters)."""
-        tc = self.cfg.train
-        # Seed at least one full window per env: before it, no sampled window is valid.
-        seed_iters = max(math.ceil(tc.seed_steps / (tc.num_envs * tc.steps_per_iter)),
-                         math.ceil(self.window / tc.steps_per_iter))
-        if ts_iteration < seed_iters:
+        if ts_iteration < self.seed_iters:
             return SEED
-        if ts_iteration < seed_iters + self.pretrain_iters:
+        if ts_iteration < self.seed_iters + self.pretrain_iters:
             return PRETRAIN
         return TRAIN
 

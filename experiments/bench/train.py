@@ -69,7 +69,7 @@ def bench_variant(cfg, repeats: int, profile_dir: str | None = None) -> dict:
     trainer = Trainer(cfg)
     start = time.perf_counter()
     ts = trainer.init(jax.random.key(cfg.seed))
-    for _ in range(max(1, tc.seed_steps // (tc.num_envs * tc.steps_per_iter))):
+    for _ in range(trainer.seed_iters):  # the trainer's own seeding schedule
         ts, _ = trainer.iteration(ts, jnp.int32(SEED))
     jax.block_until_ready(ts.env_steps)
     first_s = time.perf_counter() - start  # init + compile + seeding
