@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from seqwm_jax import message, replay
+from seqwm_jax import losses, message, replay
 from seqwm_jax.agent import build_messages, make_agent, rollout, visible_slots
 from seqwm_jax.config import preset
 from seqwm_jax.train import SEED, Trainer, replay_updates
@@ -78,14 +78,17 @@ def open_loop_predictions(wm: WorldModel, ucfg, params, batch: Batch, order: jax
 def prediction_errors(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Array,
                       key: jax.Array) -> dict[str, jax.Array]:
     """Open-loop errors of every agent over the batch's horizon, indexed by its position in
-    ``order``: ``reward`` and ``dynamics``, each (n, H) means over the batch."""
+    ``order``: ``reward`` and ``dynamics``, each (n, H) means over the samples still in their
+    first episode at each step (a window may run past a termination: ``losses.live_mask``)."""
     pred = open_loop_predictions(wm, ucfg, params, batch, order, key)
+    live = losses.live_mask(batch.terminated, batch.length)  # (H, B)
+    live_mean = lambda x: jnp.sum(x * live, axis=-1) / jnp.maximum(jnp.sum(live, axis=-1), 1)  # noqa: E731
 
     def dynamics_error(agent, zs):
         encoded = wm.encode(agent_params(params, agent), batch.obs[1:, :, agent])
-        return jnp.mean((zs[1:] - encoded) ** 2, axis=(1, 2))
+        return live_mean(jnp.mean((zs[1:] - encoded) ** 2, axis=2))
 
-    return {"reward": jnp.mean(jnp.abs(pred["reward"] - batch.reward), axis=2),
+    return {"reward": live_mean(jnp.abs(pred["reward"] - batch.reward)),
             "dynamics": jax.vmap(dynamics_error)(order, pred["latent"])}
 
 

@@ -462,36 +462,39 @@ def _td_target(wm: WorldModel, ucfg: UpdateConfig, gamma: float, p: Params,
 
 def _model_loss(wm: WorldModel, ucfg: UpdateConfig, mp: Params, obs0: jax.Array,
                 actions: jax.Array, z_target: jax.Array, e_roll: jax.Array,
-                reward: jax.Array, td: jax.Array, dropout_key: jax.Array | None
-                ) -> tuple[jax.Array, dict[str, jax.Array]]:
+                reward: jax.Array, td: jax.Array, live: jax.Array,
+                dropout_key: jax.Array | None) -> tuple[jax.Array, dict[str, jax.Array]]:
     """World-model loss of Eq. 3 for one agent: c_dyn consistency + c_rew reward + c_q value.
 
     mp: model params (encoder, dynamics, reward, critic). obs0 (B, O), actions (H, B, A),
-    z_target (H, B, d) = sg(E(o_{1..H})), e_roll (H, B, M), reward (H, B), td (H, B).
+    z_target (H, B, d) = sg(E(o_{1..H})), e_roll (H, B, M), reward (H, B), td (H, B),
+    live (H, B) the steps before the window's first termination (``losses.live_mask``).
     Reward and Q logits are taken at the rollout latents ẑ_0..ẑ_{H-1} (TD-MPC2).
     """
     zs = rollout(wm, mp, obs0, actions, e_roll)  # (H+1, B, d)
     z = zs[:-1]
-    cons = losses.consistency_loss(zs[1:], z_target, ucfg.rho)
-    rew = losses.reward_loss(wm, wm.reward(mp, z, actions, e_roll), reward, ucfg.rho)
+    cons = losses.consistency_loss(zs[1:], z_target, ucfg.rho, live)
+    rew = losses.reward_loss(wm, wm.reward(mp, z, actions, e_roll), reward, ucfg.rho, live)
     val = losses.value_loss(wm, wm.Q(mp["critic"], z, actions, e_roll, dropout_key), td,
-                            ucfg.rho)
+                            ucfg.rho, live)
     total = (ucfg.consistency_coef * cons + ucfg.reward_coef * rew + ucfg.value_coef * val)
     return total, {"consistency_loss": cons, "reward_loss": rew, "value_loss": val,
                    "model_loss": total}
 
 
 def _actor_loss(wm: WorldModel, ucfg: UpdateConfig, actor: Params, critic: Params,
-                z: jax.Array, e: jax.Array, scale: jax.Array, key: jax.Array
+                z: jax.Array, e: jax.Array, live: jax.Array, scale: jax.Array, key: jax.Array
                 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """HASAC actor loss (Eq. 5) at encoded latents ``z`` (L, B, d) (detached) with policy
-    messages ``e`` (L, B, M); Q̄ = mean of 2 random online heads, critic detached, no
-    dropout. The running scale is updated with Q̄ at t = 0 first, as TD-MPC2 does."""
+    messages ``e`` (L, B, M) at the live steps ``live`` (L, B); Q̄ = mean of 2 random online
+    heads, critic detached, no dropout. The running scale is updated with Q̄ at t = 0 first
+    (always live), as TD-MPC2 does."""
     k_pi, k_q = jax.random.split(key)
     a, info = wm.pi({"actor": actor}, z, e, k_pi)
     q = wm.q_value(jax.lax.stop_gradient(critic), z, a, e, k_q, reduce="avg")  # (L, B)
     new_scale = losses.update_q_scale(scale, q[0], ucfg.tau)
-    loss = losses.actor_loss(info["log_prob"], q, new_scale, ucfg.entropy_coef, ucfg.rho)
+    loss = losses.actor_loss(info["log_prob"], q, new_scale, ucfg.entropy_coef, ucfg.rho,
+                             live)
     return loss, {"actor_loss": loss, "actor_q": jnp.mean(q),
                   "entropy": -jnp.mean(info["log_prob"]), "q_scale": new_scale}
 
@@ -530,10 +533,12 @@ def agent_losses(wm: WorldModel, ucfg: UpdateConfig, p: Params, target_critic: P
     td = _td_target(wm, ucfg, discount(wm, ucfg), p, target_critic, z_pi[boot_s],
                     x["e_pi"][boot_s], batch.reward, batch.terminated, k_td)
     dropout_key = k_drop if wm.cfg.dropout > 0 else None
+    live = losses.live_mask(batch.terminated, ucfg.horizon + 1)  # (H+1, B)
     _, out = _model_loss(wm, ucfg, model_params(p), x["obs0"], x["actions"], z_pi[target_s],
-                         x["e_roll"], batch.reward[: ucfg.horizon], td, dropout_key)
+                         x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
+                         dropout_key)
     _, actor_out = _actor_loss(wm, ucfg, p["actor"], p["critic"], z_pi[actor_s],
-                               x["e_pi"][actor_s], q_scale, k_actor)
+                               x["e_pi"][actor_s], live, q_scale, k_actor)
     return {**out, **actor_out, "td_target": jnp.mean(td)}
 
 
@@ -575,9 +580,11 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
 
     # World-model step (Eq. 3), on the raveled modules.
     dropout_key = k_drop if wm.cfg.dropout > 0 else None
+    live = losses.live_mask(batch.terminated, ucfg.horizon + 1)  # (H+1, B)
     (_, m_out), m_grads = jax.value_and_grad(
         lambda q: _model_loss(wm, ucfg, q, x["obs0"], x["actions"], z_pi[target_s],
-                              x["e_roll"], batch.reward[: ucfg.horizon], td, dropout_key),
+                              x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
+                              dropout_key),
         has_aux=True)(model_params(p))
     flat_mp = {k: flat_p[layout.segment(k)] for k in MODEL_KEYS}
     flat_mg = flat_modules(m_grads)
@@ -589,7 +596,7 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
     z_new = jax.lax.stop_gradient(wm.encode(mp_new, x["obs_pi"]))
     (_, a_out), a_grads = jax.value_and_grad(
         lambda act: _actor_loss(wm, ucfg, act, mp_new["critic"], z_new[actor_s],
-                                x["e_pi"][actor_s], scale, k_actor),
+                                x["e_pi"][actor_s], live, scale, k_actor),
         has_aux=True)(p["actor"])
     flat_ap = {"actor": flat_p[layout.segment("actor")]}
     flat_ag = flat_modules({"actor": a_grads})
@@ -725,9 +732,12 @@ def prediction_errors(wm: WorldModel, params: Params, batch: Batch,
                       order: jax.Array) -> dict[str, jax.Array]:
     """Open-loop prediction errors over the batch's whole length (paper Fig. 6):
     ``latent`` (H, n) mean squared error of ẑ^i_{t+1} against E^i(o^i_{t+1}) and ``reward``
-    (H, n) mean squared error of the predicted team reward, per step t and agent."""
+    (H, n) mean squared error of the predicted team reward, per step t and agent, over the
+    samples still in their first episode at t (``losses.live_mask``)."""
     latents, logits = team_rollout(wm, params, batch.obs[0], batch.action, order)
     enc = jax.vmap(wm.encode, in_axes=(0, 2), out_axes=2)(params, batch.obs[1:])
-    latent_err = jnp.mean(jnp.square(latents[1:] - enc), axis=(1, 3))
-    reward_err = jnp.mean(jnp.square(wm.to_scalar(logits) - batch.reward[..., None]), axis=1)
+    live = losses.live_mask(batch.terminated, batch.length)[..., None]  # (H, B, 1)
+    live_mean = lambda x: jnp.sum(x * live, axis=1) / jnp.maximum(jnp.sum(live, axis=1), 1)  # noqa: E731
+    latent_err = live_mean(jnp.mean(jnp.square(latents[1:] - enc), axis=3))
+    reward_err = live_mean(jnp.square(wm.to_scalar(logits) - batch.reward[..., None]))
     return {"latent": latent_err, "reward": reward_err}

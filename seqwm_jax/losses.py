@@ -23,40 +23,64 @@ def rho_weights(length: int, rho: float) -> jax.Array:
     return jnp.power(rho, jnp.arange(length, dtype=jnp.float32))
 
 
-def consistency_loss(z_pred: jax.Array, z_target: jax.Array, rho: float) -> jax.Array:
+def live_mask(terminated: jax.Array, length: int) -> jax.Array:
+    """``(length, B)``: 1 at the steps ``t`` that still belong to the sub-trajectory's first
+    episode, ``prod_{l<t} (1 - term_l)``; 0 after its termination.
+
+    A sampled window may run past a termination (:func:`seqwm_jax.replay.valid_starts`), so
+    that the steps leading to a success that ends the episode start windows as often as any
+    other; the terminal transition itself is real (its reward, its true final observation),
+    what follows it is the next episode's and is masked out of every loss term.
+    terminated: (T, B) with ``T >= length - 1``.
+    """
+    cont = 1.0 - terminated[: length - 1]
+    return jnp.concatenate([jnp.ones_like(terminated[:1]), jnp.cumprod(cont, axis=0)], axis=0)
+
+
+def _discounted_mean(per_sample: jax.Array, rho: float, mask: jax.Array | None) -> jax.Array:
+    """``sum_t rho^t mean_B(mask * x)_t / L`` of a ``(L, B)`` array. Masked entries count as
+    zeros, not as absent samples, so a live sample-step weighs the same with or without masks."""
+    if mask is not None:
+        per_sample = per_sample * mask
+    per_t = jnp.mean(per_sample, axis=1)
+    return jnp.sum(rho_weights(per_t.shape[0], rho) * per_t) / per_t.shape[0]
+
+
+def consistency_loss(z_pred: jax.Array, z_target: jax.Array, rho: float,
+                     mask: jax.Array | None = None) -> jax.Array:
     """Latent consistency ``sum_t rho^t ||ẑ_{t+1} - sg(E(o_{t+1}))||^2 / H`` (Eq. 3, dynamics term).
 
     z_pred:   (H, B, d) rollout latents ẑ_1..ẑ_H (predicted latents fed forward).
     z_target: (H, B, d) encoded next observations; detached here (sg in Eq. 3).
+    mask:     (H, B) live steps (:func:`live_mask`), or None for all.
     The squared error is averaged over batch *and* latent dims, as TD-MPC2's ``F.mse_loss``.
     Returns a scalar.
     """
-    err = jnp.mean(jnp.square(z_pred - jax.lax.stop_gradient(z_target)), axis=(1, 2))  # (H,)
-    return jnp.sum(rho_weights(err.shape[0], rho) * err) / err.shape[0]
+    err = jnp.mean(jnp.square(z_pred - jax.lax.stop_gradient(z_target)), axis=2)  # (H, B)
+    return _discounted_mean(err, rho, mask)
 
 
-def reward_loss(wm: WorldModel, logits: jax.Array, reward: jax.Array, rho: float) -> jax.Array:
+def reward_loss(wm: WorldModel, logits: jax.Array, reward: jax.Array, rho: float,
+                mask: jax.Array | None = None) -> jax.Array:
     """Reward soft cross-entropy ``sum_t rho^t SoftCE(R̂_t, r_t) / H`` (Eq. 3, reward term).
 
-    logits: (H, B, K) reward logits at the rollout latents; reward: (H, B) team rewards.
-    Returns a scalar.
+    logits: (H, B, K) reward logits at the rollout latents; reward: (H, B) team rewards;
+    mask: (H, B) live steps or None. Returns a scalar.
     """
-    ce = jnp.mean(wm.soft_ce(logits, reward), axis=1)  # (H,)
-    return jnp.sum(rho_weights(ce.shape[0], rho) * ce) / ce.shape[0]
+    return _discounted_mean(wm.soft_ce(logits, reward), rho, mask)
 
 
 def value_loss(wm: WorldModel, q_logits: jax.Array, td_target: jax.Array,
-               rho: float) -> jax.Array:
+               rho: float, mask: jax.Array | None = None) -> jax.Array:
     """Critic soft cross-entropy over all heads ``sum_t rho^t mean_q SoftCE(Q̂^q_t, G_t) / H``
     (Eq. 3, Q term; TD-MPC2 sums heads and divides by ``H * num_q``).
 
     q_logits: (Q, H, B, K) every head's logits at the rollout latents and data actions.
-    td_target: (H, B) TD targets ``G_t`` (detached here).
+    td_target: (H, B) TD targets ``G_t`` (detached here). mask: (H, B) live steps or None.
     Returns a scalar.
     """
     ce = wm.soft_ce(q_logits, jax.lax.stop_gradient(td_target)[None])  # (Q, H, B)
-    ce = jnp.mean(ce, axis=(0, 2))  # (H,)
-    return jnp.sum(rho_weights(ce.shape[0], rho) * ce) / ce.shape[0]
+    return _discounted_mean(jnp.mean(ce, axis=0), rho, mask)
 
 
 def n_step_td_target(reward: jax.Array, terminated: jax.Array, bootstrap: jax.Array,
@@ -88,17 +112,17 @@ def n_step_td_target(reward: jax.Array, terminated: jax.Array, bootstrap: jax.Ar
 
 
 def actor_loss(log_prob: jax.Array, q: jax.Array, scale: jax.Array, entropy_coef: float,
-               rho: float) -> jax.Array:
+               rho: float, mask: jax.Array | None = None) -> jax.Array:
     """HASAC actor loss ``sum_t rho^t mean_B[alpha log π(â_t|z_t,e_t) - Q̄(z_t,â_t,e_t)/scale] / L``
     (paper Eq. 5 with SPEC's sign convention; TD-MPC2's ``update_pi``).
 
     log_prob: (L, B) log-densities of the reparameterised actions (gradient to the actor).
     q: (L, B) mean of 2 random online heads at the actor's actions (critic params detached).
-    scale: () running Q scale (detached here).
+    scale: () running Q scale (detached here). mask: (L, B) live steps or None.
     Returns a scalar.
     """
-    per_t = jnp.mean(entropy_coef * log_prob - q / jax.lax.stop_gradient(scale), axis=1)
-    return jnp.sum(rho_weights(per_t.shape[0], rho) * per_t) / per_t.shape[0]
+    per_sample = entropy_coef * log_prob - q / jax.lax.stop_gradient(scale)
+    return _discounted_mean(per_sample, rho, mask)
 
 
 def update_q_scale(scale: jax.Array, q: jax.Array, tau: float) -> jax.Array:

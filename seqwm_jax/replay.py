@@ -5,8 +5,17 @@ environments, written one chunk of rows at a time (all envs step together). Each
 transition ``(o_t, a_t, r_t, term_t, end_t, o'_t)`` where ``o'_t`` is the *true* next observation
 (the env's ``info["final_obs"]``), so an episode's last transition never points at a reset
 observation. A sub-trajectory of ``T`` transitions starting at row ``r`` is valid when its rows
-are written, consecutive in time (it does not run over the write head) and no episode ends
-before its last transition; sampling is uniform over all valid (row, env) starts.
+are written, consecutive in time (it does not run over the write head) and no episode is
+*cut off by its time limit* before its last transition; sampling is uniform over all valid
+(row, env) starts.
+
+A window may run past a true termination: the update masks what follows it
+(:func:`seqwm_jax.losses.live_mask`). Were it refused, as time-outs are, the last ``T - 1``
+steps of every terminated episode would start no window, and with the paper's ``n_step = 20``
+the success that ends a PushBox episode would lie beyond the rollout horizon of every window
+that holds it: the reward model would never see it. A time-out, by contrast, needs its
+n-step returns bootstrapped at the final observation, which only the window's last
+transition provides.
 
 The env axis ``E`` is the natural axis to shard over devices.
 """
@@ -88,11 +97,12 @@ def valid_starts(buffer: ReplayBuffer, length: int) -> jax.Array:
     oldest = (buffer.head - buffer.filled) % rows
     age = (jnp.arange(rows) - oldest) % rows  # chronological position of each row
     written = (age + length <= buffer.filled)[:, None]
-    # An episode may end only at the window's last transition.
-    ends_inside = jnp.zeros_like(buffer.data.end, dtype=bool)
+    # A time-out only at the window's last transition; terminations anywhere (module doc).
+    timeout = (buffer.data.end > 0) & (buffer.data.terminated == 0)
+    timeout_inside = jnp.zeros_like(timeout)
     for offset in range(length - 1):  # static, small (horizon + n_step - 2)
-        ends_inside |= jnp.roll(buffer.data.end, -offset, axis=0) > 0
-    return written & ~ends_inside
+        timeout_inside |= jnp.roll(timeout, -offset, axis=0)
+    return written & ~timeout_inside
 
 
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int, length: int) -> Batch:
@@ -113,6 +123,8 @@ def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int, length: int) -
     rows = (start[None, :] + jnp.arange(length)[:, None]) % buffer.rows  # (T, B)
     take = lambda x: x[rows, env[None, :]]  # noqa: E731  (T, B, ...)
     d = buffer.data
-    obs = jnp.concatenate([take(d.obs), take(d.next_obs)[-1:]], axis=0)
+    # o_{t+1} is each transition's own next observation: the true final one after a
+    # termination inside the window, equal to the next row's o_t everywhere else.
+    obs = jnp.concatenate([take(d.obs)[:1], take(d.next_obs)], axis=0)
     return Batch(obs=obs, action=take(d.action), reward=take(d.reward),
                  terminated=take(d.terminated))

@@ -10,13 +10,14 @@ from flax import struct
 class Batch:
     """A batch of ``B`` team sub-trajectories, time-major, as the update consumes it.
 
-    Each sub-trajectory holds ``T = horizon + n_step - 1`` consecutive transitions of one
-    episode and never crosses an episode boundary: an episode may end (by termination or by
-    time-out) only at its last transition ``T-1``.
+    Each sub-trajectory holds ``T = horizon + n_step - 1`` consecutive transitions of one env.
+    An episode may be cut off by its time limit only at the last transition ``T-1``; it may
+    terminate anywhere, and the steps after the first termination (the next episode's) are
+    masked out of every loss (``losses.live_mask``).
 
     obs:        (T+1, B, n, O) per-agent observations ``o_0 .. o_T``; ``obs[t+1]`` is the true
-                next observation of ``action[t]``. When the episode ends at ``T-1``, ``obs[T]``
-                is the episode's true final observation (the env's ``info["final_obs"]``),
+                next observation of ``action[t]``: after the step where an episode ends it is
+                the episode's true final observation (the env's ``info["final_obs"]``),
                 never the observation after an auto-reset.
     action:     (T, B, n, A)   the executed actions ``a_t`` (in [-1, 1]).
     reward:     (T, B)         the team reward ``r_t`` received for ``(o_t, a_t)``.

@@ -42,41 +42,42 @@ def test_insert_wraps_and_counts():
         replay.insert(buf, _chunk(0, 3, 2))
 
 
-def test_windows_never_cross_episode_ends_or_the_write_head():
+def test_windows_cross_terminations_but_not_time_outs_nor_the_write_head():
     buf = replay.init(rows=8, num_envs=2, num_agents=1, obs_size=2, action_size=1)
-    buf = replay.insert(buf, _chunk(0, 4, 2, ends={(1, 0): "trunc"}))
-    buf = replay.insert(buf, _chunk(4, 4, 2, ends={(1, 1): "term"}))  # time 5, env 1
+    buf = replay.insert(buf, _chunk(0, 4, 2))
+    buf = replay.insert(buf, _chunk(4, 4, 2, ends={(1, 0): "trunc", (1, 1): "term"}))  # time 5
     buf = replay.insert(buf, _chunk(8, 4, 2))  # rows 0..3 now hold times 8..11
     valid = np.asarray(replay.valid_starts(buf, 3))
-    # Chronological times 4..11 are stored; windows of 3 may start at times 4..9, must not have
-    # an episode end before their last transition, and must not run over the head (time 11+).
+    # Chronological times 4..11 are stored; windows of 3 may start at times 4..9, must not hold
+    # a time-out before their last transition (env 0's at time 5) and must not run over the
+    # head (time 11+). Env 1's termination at time 5 may lie anywhere in a window.
     times = np.asarray(buf.data.reward)
     for r in range(8):
         for e in range(2):
-            t0 = times[r, e]
-            ends = [(t, e) for t in range(int(t0), int(t0) + 2)]
-            crosses = (5, 1) in ends  # the termination at time 5 in env 1
-            assert valid[r, e] == (t0 <= 9 and not crosses), (r, e, t0)
+            t0 = int(times[r, e])
+            cut_off = e == 0 and 5 in (t0, t0 + 1)
+            assert valid[r, e] == (t0 <= 9 and not cut_off), (r, e, t0)
 
 
-def test_sampled_windows_are_consecutive_and_end_in_the_true_final_obs():
+def test_sampled_windows_are_consecutive_and_hold_the_true_final_obs():
     buf = replay.init(rows=16, num_envs=3, num_agents=1, obs_size=2, action_size=1)
     buf = replay.insert(buf, _chunk(0, 8, 3, ends={(3, 0): "trunc", (5, 2): "term"}))
     batch = replay.sample(buf, jax.random.key(0), 512, 3)
     assert batch.obs.shape == (4, 512, 1, 2) and batch.action.shape == (3, 512, 1, 1)
     obs = np.asarray(batch.obs[:, :, 0])
     t, env = obs[..., 0], obs[0, :, 1]
-    ends_here = (obs[-1, :, 0] < -900)
-    # Consecutive times within one env, except a true final obs closing the window.
-    np.testing.assert_array_equal(t[1:3], t[0:2] + 1)
-    assert np.all((t[3] == t[2] + 1) | ends_here)
-    # An episode end only at the last transition: those windows close with the final obs.
-    last_t = t[2]
-    expected_ends = ((last_t == 3) & (env == 0)) | ((last_t == 5) & (env == 2))
-    np.testing.assert_array_equal(ends_here, expected_ends)
+    t0 = t[0].astype(int)
     term = np.asarray(batch.terminated)
-    np.testing.assert_array_equal(term[-1], ((last_t == 5) & (env == 2)).astype(np.float32))
-    assert term[:-1].sum() == 0
-    # Every valid (start, env) is drawn: 3 envs x 6 starts minus the crossing ones.
-    starts = set(zip(t[0].astype(int), env.astype(int), strict=True))
-    assert len(starts) == 18 - 2 - 2
+    for h in range(3):
+        # o_{h+1} is transition h's own next observation: the true final one (-1000 - time)
+        # where an episode ends at h, the next time step everywhere else.
+        ends_at_h = ((t0 + h == 3) & (env == 0)) | ((t0 + h == 5) & (env == 2))
+        np.testing.assert_array_equal(t[h + 1], np.where(ends_at_h, -1000.0 - (t0 + h),
+                                                         t0 + h + 1))
+        np.testing.assert_array_equal(term[h], ((t0 + h == 5) & (env == 2)).astype(np.float32))
+    # Env 0's time-out only at a window's last transition; env 2's termination anywhere.
+    assert not np.any((env == 0) & np.isin(t0, [2, 3]))
+    assert np.any((env == 2) & (t0 == 3)) and np.any((env == 2) & (t0 == 5))
+    # Every valid (start, env) is drawn: 3 envs x 6 starts minus env 0's two cut-off ones.
+    starts = set(zip(t0, env.astype(int), strict=True))
+    assert len(starts) == 18 - 2

@@ -129,6 +129,17 @@ def test_rollout_losses_and_actor_loss_hand_computed():
                                ((-0.1 - 2.0) + 0.5 * (-0.1 - 4.0)) / 2, rtol=1e-6)
 
 
+def test_live_mask_removes_the_steps_after_a_termination():
+    term = jnp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # (T=3, B=3)
+    np.testing.assert_array_equal(losses.live_mask(term, 4),
+                                  [[1, 1, 1], [1, 0, 1], [0, 0, 1], [0, 0, 1]])
+    # A masked sample-step adds nothing and the live ones keep their weight (1/B, not 1/live).
+    z_target, z = jnp.zeros((2, 2, 4)), jnp.ones((2, 2, 4))
+    mask = jnp.array([[1.0, 1.0], [1.0, 0.0]])
+    np.testing.assert_allclose(losses.consistency_loss(z, z_target, 0.5, mask),
+                               (1.0 + 0.5 * 0.5) / 2, rtol=1e-6)
+
+
 def test_q_scale_is_running_5_95_percentile_range():
     q = jnp.arange(101.0)  # 5th / 95th percentiles 5 and 95: range 90
     np.testing.assert_allclose(losses.update_q_scale(jnp.array(1.0), q, 0.01), 1 + 0.01 * 89,
@@ -239,6 +250,42 @@ def test_an_agent_update_sees_only_its_predecessors(state0, batch):
         for variant in (run(mode, state0, swapped, key)[0], run(mode, bumped, batch, key)[0]):
             assert trees_equal(agent_slice(base.params, 0), agent_slice(variant.params, 0)) \
                 == same, (first, mode)
+
+
+def test_what_follows_a_termination_never_reaches_the_update(state0, batch):
+    """A window may run past a termination (the replay buffer lets it); whatever the next
+    episode put after it (observations, actions, rewards, terminations) must not change the
+    update. Terminations at steps 0, 1 and 2 of a third of the samples each, the rest live."""
+    b = UCFG.batch_size
+    k = np.arange(b) % 6  # k < 3: terminates at step k; k >= 3: no termination
+    term = (np.arange(T)[:, None] == k[None, :]).astype(np.float32)  # (T, B)
+    after = np.arange(T + 1)[:, None] > k[None, :] + 1  # obs beyond the true final o_{k+1}
+    ended = jnp.asarray(term)
+    base = batch.replace(terminated=ended)
+    rng = np.random.default_rng(9)
+    junk = lambda x, m: jnp.where(jnp.asarray(m).reshape(m.shape + (1,) * (x.ndim - 2)),  # noqa: E731
+                                  jnp.asarray(rng.normal(0, 3, x.shape), x.dtype), x)
+    cut = (k < 3)[None, :]
+    later = np.arange(T)[:, None] > k[None, :]  # transitions after the terminal one
+    noisy = base.replace(
+        obs=junk(base.obs, after & cut), action=junk(base.action, later & cut),
+        reward=junk(base.reward, later & cut),
+        terminated=jnp.where(jnp.asarray(later & cut),
+                             jnp.asarray(rng.integers(0, 2, term.shape), jnp.float32), ended))
+    key = jax.random.key(3)
+    s_base, m_base = run("seq", state0, base, key)
+    s_noisy, m_noisy = run("seq", state0, noisy, key)
+    for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss"):
+        np.testing.assert_allclose(m_noisy[name], m_base[name], rtol=1e-5, err_msg=name)
+    for x, y in zip(jax.tree.leaves(s_base.params), jax.tree.leaves(s_noisy.params), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    # And the junk would have mattered without the masks: the same junk rewards in windows
+    # without a termination move the reward head's update (its loss at the zero-initialised
+    # head is log K whatever the targets, its gradient is not).
+    live_junk = batch.replace(reward=junk(batch.reward, later & cut))
+    head = lambda st: np.asarray(st.params["reward"]["Dense_0"]["kernel"])  # noqa: E731
+    assert not np.allclose(head(run("seq", state0, live_junk, key)[0]),
+                           head(run("seq", state0, batch, key)[0]), rtol=1e-4, atol=1e-6)
 
 
 def test_non_finite_updates_are_skipped_and_counted(state0, batch):
