@@ -82,13 +82,12 @@ def prediction_errors(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Arr
     first episode at each step (a window may run past a termination: ``losses.live_mask``)."""
     pred = open_loop_predictions(wm, ucfg, params, batch, order, key)
     live = losses.live_mask(batch.terminated, batch.length)  # (H, B)
-    live_mean = lambda x: jnp.sum(x * live, axis=-1) / jnp.maximum(jnp.sum(live, axis=-1), 1)  # noqa: E731
 
     def dynamics_error(agent, zs):
         encoded = wm.encode(agent_params(params, agent), batch.obs[1:, :, agent])
-        return live_mean(jnp.mean((zs[1:] - encoded) ** 2, axis=2))
+        return losses.masked_mean(jnp.mean((zs[1:] - encoded) ** 2, axis=2), live, -1)
 
-    return {"reward": live_mean(jnp.abs(pred["reward"] - batch.reward)),
+    return {"reward": losses.masked_mean(jnp.abs(pred["reward"] - batch.reward), live, -1),
             "dynamics": jax.vmap(dynamics_error)(order, pred["latent"])}
 
 

@@ -737,7 +737,7 @@ def prediction_errors(wm: WorldModel, params: Params, batch: Batch,
     latents, logits = team_rollout(wm, params, batch.obs[0], batch.action, order)
     enc = jax.vmap(wm.encode, in_axes=(0, 2), out_axes=2)(params, batch.obs[1:])
     live = losses.live_mask(batch.terminated, batch.length)[..., None]  # (H, B, 1)
-    live_mean = lambda x: jnp.sum(x * live, axis=1) / jnp.maximum(jnp.sum(live, axis=1), 1)  # noqa: E731
-    latent_err = live_mean(jnp.mean(jnp.square(latents[1:] - enc), axis=3))
-    reward_err = live_mean(jnp.square(wm.to_scalar(logits) - batch.reward[..., None]))
+    latent_err = losses.masked_mean(jnp.mean(jnp.square(latents[1:] - enc), axis=3), live, 1)
+    reward_err = losses.masked_mean(
+        jnp.square(wm.to_scalar(logits) - batch.reward[..., None]), live, 1)
     return {"latent": latent_err, "reward": reward_err}

@@ -37,6 +37,12 @@ def live_mask(terminated: jax.Array, length: int) -> jax.Array:
     return jnp.concatenate([jnp.ones_like(terminated[:1]), jnp.cumprod(cont, axis=0)], axis=0)
 
 
+def masked_mean(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
+    """Mean of ``x`` over ``axis`` at the entries where ``mask`` is 1 (0 where none is);
+    ``mask`` broadcasts against ``x``. For diagnostics over live steps (:func:`live_mask`)."""
+    return jnp.sum(x * mask, axis=axis) / jnp.maximum(jnp.sum(mask, axis=axis), 1.0)
+
+
 def _discounted_mean(per_sample: jax.Array, rho: float, mask: jax.Array | None) -> jax.Array:
     """``sum_t rho^t mean_B(mask * x)_t / L`` of a ``(L, B)`` array. Masked entries count as
     zeros, not as absent samples, so a live sample-step weighs the same with or without masks."""
