@@ -111,7 +111,8 @@ def predictions(trainer: Trainer, params: Any, obs_at: jax.Array, traj: dict[str
     horizon = trainer.cfg.planner.horizon
     obs = jnp.concatenate([obs_at[None], traj["obs"][:horizon]])[:, None]  # (H+1, 1, n, O)
     batch = Batch(obs=obs, action=traj["action"][:horizon, None],
-                  reward=traj["reward"][:horizon, None], terminated=jnp.zeros((horizon, 1)))
+                  reward=traj["reward"][:horizon, None], terminated=jnp.zeros((horizon, 1)),
+                  truncated=jnp.zeros((horizon, 1)))
     order = jnp.arange(trainer.spec.num_agents)
     pred = open_loop_predictions(trainer.wm, trainer.cfg.update, params, batch, order, key)
     return {"reward": pred["reward"][:, :, 0], "q": pred["q"][:, 0]}

@@ -79,9 +79,9 @@ def prediction_errors(wm: WorldModel, ucfg, params, batch: Batch, order: jax.Arr
                       key: jax.Array) -> dict[str, jax.Array]:
     """Open-loop errors of every agent over the batch's horizon, indexed by its position in
     ``order``: ``reward`` and ``dynamics``, each (n, H) means over the samples still in their
-    first episode at each step (a window may run past a termination: ``losses.live_mask``)."""
+    first episode at each step (a window may run past an episode's end: ``losses.live_mask``)."""
     pred = open_loop_predictions(wm, ucfg, params, batch, order, key)
-    live = losses.live_mask(batch.terminated, batch.length)  # (H, B)
+    live = losses.live_mask(batch.ended, batch.length)  # (H, B)
 
     def dynamics_error(agent, zs):
         encoded = wm.encode(agent_params(params, agent), batch.obs[1:, :, agent])

@@ -53,8 +53,8 @@ from seqwm_jax.world_model import EnvSpec, Params, WorldModel, agent_params
 __all__ = [
     "AgentState", "Batch", "TeamMessages", "Layout", "MODEL_KEYS", "make_agent",
     "make_optimizers", "update", "build_messages", "agent_losses", "visible_slots", "receive",
-    "rollout", "team_rollout", "prediction_errors", "policy_times", "discount", "check_batch",
-    "flat_modules", "model_params",
+    "rollout", "team_rollout", "prediction_errors", "num_policy_times", "policy_observations",
+    "discount", "check_batch", "flat_modules", "model_params",
 ]
 
 MODEL_KEYS = ("encoder", "dynamics", "reward", "critic")
@@ -226,12 +226,24 @@ def discount(wm: WorldModel, ucfg: UpdateConfig) -> float:
     return discount_from_episode_length(wm.spec.episode_length)
 
 
-def policy_times(horizon: int, n_step: int) -> tuple[int, ...]:
-    """Observation times at which the policy is evaluated (static): ``0..H`` for the actor
-    loss (and the 1-step targets), ``n..T`` for the n-step bootstraps. Both are contiguous
-    runs of the returned tuple, so they are sliced, never gathered."""
-    t_last = horizon + n_step - 1
-    return tuple(sorted(set(range(horizon + 1)) | set(range(n_step, t_last + 1))))
+def num_policy_times(horizon: int, n_step: int) -> int:
+    """P, the number of observation times at which the update evaluates the policy (see
+    :func:`policy_observations`): ``H + 1``, plus ``H`` bootstrap times when ``n_step > 1``."""
+    return horizon + 1 if n_step == 1 else 2 * horizon + 1
+
+
+def policy_observations(batch: Batch, horizon: int, n_step: int) -> jax.Array:
+    """The team's observations at the policy times, ``(P, B, n, O)``: ``o_0..o_H`` for the
+    actor loss and the consistency targets, then ``o_{t+m_t}`` for ``t < H``, where the n-step
+    target ``G_t`` bootstraps (``losses.bootstrap_steps``: ``m_t = n`` unless the episode ends
+    sooner). With ``n_step = 1``, ``m_t = 1`` and the bootstraps are ``o_1..o_H`` already in
+    the first run, so nothing is appended."""
+    head = batch.obs[: horizon + 1]
+    if n_step == 1:
+        return head
+    t_boot = jnp.arange(horizon)[:, None] + losses.bootstrap_steps(batch.ended, horizon, n_step)
+    boot = batch.obs[t_boot, jnp.arange(batch.batch_size)[None, :]]  # (H, B, n, O)
+    return jnp.concatenate([head, boot], axis=0)
 
 
 def check_batch(batch: Batch, spec: EnvSpec, ucfg: UpdateConfig) -> None:
@@ -240,7 +252,7 @@ def check_batch(batch: Batch, spec: EnvSpec, ucfg: UpdateConfig) -> None:
     n, o, a = spec.num_agents, spec.obs_size, spec.action_size
     b = batch.action.shape[1] if batch.action.ndim > 1 else None  # B: any, but consistent
     want = {"obs": (t + 1, b, n, o), "action": (t, b, n, a), "reward": (t, b),
-            "terminated": (t, b)}
+            "terminated": (t, b), "truncated": (t, b)}
     for name, shape in want.items():
         got = getattr(batch, name).shape
         if got != shape:
@@ -282,7 +294,7 @@ class TeamMessages:
 
     rollout: Message with latent (H, B, n, d_z), action (H, B, n, A), mask (H, B, n).
     policy:  Message with latent (P, B, n, d_z), action (P, B, n, A), mask (P, B, n), at the
-             observation times :func:`policy_times` (P of them).
+             observation times of :func:`policy_observations` (P of them).
     """
 
     rollout: Message
@@ -397,12 +409,12 @@ def _initial_messages(wm: WorldModel, ucfg: UpdateConfig, params: Params, batch:
     sweep of the actors, each seeing the others' latents with zero actions. The sequential
     scan then refreshes each slot with the updated agent's predictions (Gauss-Seidel)."""
     h, b = ucfg.horizon, batch.batch_size
-    times = np.asarray(policy_times(h, ucfg.n_step))
     if wm.cfg.message_mode != "cen":
-        return _empty_messages(wm, h, len(times), b)
+        return _empty_messages(wm, h, num_policy_times(h, ucfg.n_step), b)
     _, roll = _joint_rollout(wm, params, batch.obs[0], batch.action[:h])
     n = wm.spec.num_agents
-    z_pi = jax.vmap(wm.encode, in_axes=(0, 2), out_axes=2)(params, batch.obs[times])
+    obs_pi = policy_observations(batch, h, ucfg.n_step)
+    z_pi = jax.vmap(wm.encode, in_axes=(0, 2), out_axes=2)(params, obs_pi)
     zero_actions = Message(z_pi, jnp.zeros((*z_pi.shape[:-1], wm.spec.action_size)),
                            jnp.ones(z_pi.shape[:-1]))
 
@@ -420,7 +432,7 @@ def build_messages(wm: WorldModel, ucfg: UpdateConfig, params: Params, batch: Ba
     ``order``; the forward-only counterpart of the update's scan (no parameter changes).
     With ``comm_drop_prob > 0`` agent ``order[k]``'s received slots are dropped with the key
     of position ``k``."""
-    times = np.asarray(policy_times(ucfg.horizon, ucfg.n_step))
+    obs_pi = policy_observations(batch, ucfg.horizon, ucfg.n_step)
     k_init, k_agents = jax.random.split(key)
     msgs = _initial_messages(wm, ucfg, params, batch, k_init)
     if wm.cfg.message_mode != "seq":  # dec: nothing; cen: everyone's, from the same params
@@ -430,12 +442,12 @@ def build_messages(wm: WorldModel, ucfg: UpdateConfig, params: Params, batch: Ba
         agent, k = xs
         k_recv, k_pi = jax.random.split(k)
         p = agent_params(params, agent)
-        obs = _take_agent(batch.obs, agent)
         actions = _take_agent(batch.action, agent)[: ucfg.horizon]
         e_roll, e_pi = receive(msgs, visible_slots(wm, order, agent), k_recv,
                                ucfg.comm_drop_prob)
-        z_pi = wm.encode(p, obs[times])
-        return _broadcast(wm, p, obs[0], actions, z_pi, message.as_input(e_roll),
+        z_pi = wm.encode(p, _take_agent(obs_pi, agent))
+        return _broadcast(wm, p, _take_agent(batch.obs[0], agent, 1), actions, z_pi,
+                          message.as_input(e_roll),
                           message.as_input(e_pi), msgs, agent, k_pi), None
 
     keys = jax.random.split(k_agents, wm.spec.num_agents)
@@ -445,19 +457,20 @@ def build_messages(wm: WorldModel, ucfg: UpdateConfig, params: Params, batch: Ba
 
 # ------------------------------------------------------------------- agent losses
 def _td_target(wm: WorldModel, ucfg: UpdateConfig, gamma: float, p: Params,
-               target_critic: Params, z_boot: jax.Array, e_boot: jax.Array,
-               reward: jax.Array, terminated: jax.Array, key: jax.Array) -> jax.Array:
-    """``G_t``, t = 0..H-1 (SPEC §2.2): n-step returns bootstrapped with the min of 2 random
-    target heads at ``(z_{t+n}, â, e_{t+n})``, ``â ~ π(z_{t+n}, e_{t+n})`` (current actor).
+               target_critic: Params, z_boot: jax.Array, e_boot: jax.Array, batch: Batch,
+               key: jax.Array) -> jax.Array:
+    """``G_t``, t = 0..H-1 (SPEC §2.2): n-step returns, cut at the episode's end, bootstrapped
+    with the min of 2 random target heads at ``(z_{t+m}, â, e_{t+m})``, ``â ~ π(z_{t+m},
+    e_{t+m})`` (current actor; ``m = m_t``, ``losses.bootstrap_steps``).
 
-    z_boot (H, B, d) encoded latents at ``t+n``, e_boot (H, B, M) policy messages there,
-    reward/terminated (T, B). Returns (H, B), detached.
+    z_boot (H, B, d) encoded latents at ``t+m_t``, e_boot (H, B, M) policy messages there.
+    Returns (H, B), detached.
     """
     k_pi, k_q = jax.random.split(key)
     a, _ = wm.pi(p, z_boot, e_boot, k_pi)
     q = wm.q_value(target_critic, z_boot, a, e_boot, k_q, reduce="min")
-    return losses.n_step_td_target(reward, terminated, jax.lax.stop_gradient(q), gamma,
-                                   ucfg.n_step)
+    return losses.n_step_td_target(batch.reward, batch.terminated, batch.truncated,
+                                   jax.lax.stop_gradient(q), gamma, ucfg.n_step)
 
 
 def _model_loss(wm: WorldModel, ucfg: UpdateConfig, mp: Params, obs0: jax.Array,
@@ -468,7 +481,7 @@ def _model_loss(wm: WorldModel, ucfg: UpdateConfig, mp: Params, obs0: jax.Array,
 
     mp: model params (encoder, dynamics, reward, critic). obs0 (B, O), actions (H, B, A),
     z_target (H, B, d) = sg(E(o_{1..H})), e_roll (H, B, M), reward (H, B), td (H, B),
-    live (H, B) the steps before the window's first termination (``losses.live_mask``).
+    live (H, B) the steps before the window's first episode end (``losses.live_mask``).
     Reward and Q logits are taken at the rollout latents ẑ_0..ẑ_{H-1} (TD-MPC2).
     """
     zs = rollout(wm, mp, obs0, actions, e_roll)  # (H+1, B, d)
@@ -502,20 +515,19 @@ def _actor_loss(wm: WorldModel, ucfg: UpdateConfig, actor: Params, critic: Param
 def _agent_inputs(wm: WorldModel, ucfg: UpdateConfig, batch: Batch, msgs: TeamMessages,
                   order: jax.Array, agent: jax.Array, key: jax.Array) -> dict[str, jax.Array]:
     """Agent ``agent``'s slice of the batch and its (flattened, detached) messages."""
-    times = np.asarray(policy_times(ucfg.horizon, ucfg.n_step))
-    obs = _take_agent(batch.obs, agent)  # (T+1, B, O)
+    obs_pi = policy_observations(batch, ucfg.horizon, ucfg.n_step)  # (P, B, n, O)
     e_roll, e_pi = receive(msgs, visible_slots(wm, order, agent), key, ucfg.comm_drop_prob)
-    return {"obs0": obs[0], "obs_pi": obs[times],
+    return {"obs0": _take_agent(batch.obs[0], agent, 1), "obs_pi": _take_agent(obs_pi, agent),
             "actions": _take_agent(batch.action, agent)[: ucfg.horizon],
             "e_roll": message.as_input(e_roll), "e_pi": message.as_input(e_pi)}
 
 
 def _slices(ucfg: UpdateConfig) -> tuple[slice, slice, slice]:
-    """Positions in the policy times of: the actor's 0..H, the consistency targets 1..H and
-    the bootstraps n..T."""
-    h, times = ucfg.horizon, policy_times(ucfg.horizon, ucfg.n_step)
-    b0 = times.index(ucfg.n_step)
-    return slice(0, h + 1), slice(1, h + 1), slice(b0, b0 + h)
+    """Positions in the policy times (:func:`policy_observations`) of: the actor's 0..H, the
+    consistency targets 1..H and the bootstraps ``t + m_t``, t < H."""
+    h = ucfg.horizon
+    boot = slice(1, h + 1) if ucfg.n_step == 1 else slice(h + 1, 2 * h + 1)
+    return slice(0, h + 1), slice(1, h + 1), boot
 
 
 def agent_losses(wm: WorldModel, ucfg: UpdateConfig, p: Params, target_critic: Params,
@@ -531,9 +543,9 @@ def agent_losses(wm: WorldModel, ucfg: UpdateConfig, p: Params, target_critic: P
     actor_s, target_s, boot_s = _slices(ucfg)
     z_pi = jax.lax.stop_gradient(wm.encode(p, x["obs_pi"]))
     td = _td_target(wm, ucfg, discount(wm, ucfg), p, target_critic, z_pi[boot_s],
-                    x["e_pi"][boot_s], batch.reward, batch.terminated, k_td)
+                    x["e_pi"][boot_s], batch, k_td)
     dropout_key = k_drop if wm.cfg.dropout > 0 else None
-    live = losses.live_mask(batch.terminated, ucfg.horizon + 1)  # (H+1, B)
+    live = losses.live_mask(batch.ended, ucfg.horizon + 1)  # (H+1, B)
     _, out = _model_loss(wm, ucfg, model_params(p), x["obs0"], x["actions"], z_pi[target_s],
                          x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
                          dropout_key)
@@ -576,11 +588,11 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
     # TD targets and consistency targets with the parameters before this step (TD-MPC2).
     z_pi = jax.lax.stop_gradient(wm.encode(p, x["obs_pi"]))  # (P, B, d)
     td = _td_target(wm, ucfg, gamma, p, target, z_pi[boot_s], x["e_pi"][boot_s],
-                    batch.reward, batch.terminated, k_td)
+                    batch, k_td)
 
     # World-model step (Eq. 3), on the raveled modules.
     dropout_key = k_drop if wm.cfg.dropout > 0 else None
-    live = losses.live_mask(batch.terminated, ucfg.horizon + 1)  # (H+1, B)
+    live = losses.live_mask(batch.ended, ucfg.horizon + 1)  # (H+1, B)
     (_, m_out), m_grads = jax.value_and_grad(
         lambda q: _model_loss(wm, ucfg, q, x["obs0"], x["actions"], z_pi[target_s],
                               x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
@@ -736,7 +748,7 @@ def prediction_errors(wm: WorldModel, params: Params, batch: Batch,
     samples still in their first episode at t (``losses.live_mask``)."""
     latents, logits = team_rollout(wm, params, batch.obs[0], batch.action, order)
     enc = jax.vmap(wm.encode, in_axes=(0, 2), out_axes=2)(params, batch.obs[1:])
-    live = losses.live_mask(batch.terminated, batch.length)[..., None]  # (H, B, 1)
+    live = losses.live_mask(batch.ended, batch.length)[..., None]  # (H, B, 1)
     latent_err = losses.masked_mean(jnp.mean(jnp.square(latents[1:] - enc), axis=3), live, 1)
     reward_err = losses.masked_mean(
         jnp.square(wm.to_scalar(logits) - batch.reward[..., None]), live, 1)

@@ -128,9 +128,9 @@ class UpdateConfig:
     """gamma; None derives it from the episode length as TD-MPC2 does."""
     n_step: int = 20
     """n of the n-step TD target (paper Table 2: 20; 1 = TD-MPC2's one-step bootstrap); a
-    sampled window holds horizon + n_step - 1 transitions (past a termination, never past a
-    time-out). docs/DECISIONS.md
-    gives the measured comparison behind the default."""
+    sampled window holds horizon + n_step - 1 transitions and may cross an episode's end,
+    where the targets stop (cut short, bootstrapped at a time-out's final observation).
+    docs/DECISIONS.md gives the measured comparison behind the default."""
     comm_drop_prob: float = 0.0
     """Training-time probability of dropping each message slot (MAE-style masking)."""
     random_order: bool = True

@@ -23,18 +23,19 @@ def rho_weights(length: int, rho: float) -> jax.Array:
     return jnp.power(rho, jnp.arange(length, dtype=jnp.float32))
 
 
-def live_mask(terminated: jax.Array, length: int) -> jax.Array:
+def live_mask(ended: jax.Array, length: int) -> jax.Array:
     """``(length, B)``: 1 at the steps ``t`` that still belong to the sub-trajectory's first
-    episode, ``prod_{l<t} (1 - term_l)``; 0 after its termination.
+    episode, ``prod_{l<t} (1 - end_l)``; 0 after it ended.
 
-    A sampled window may run past a termination (:func:`seqwm_jax.replay.valid_starts`), so
-    that the steps leading to a success that ends the episode start windows as often as any
-    other; the terminal transition itself is real (its reward, its true final observation),
-    what follows it is the next episode's and is masked out of every loss term.
-    terminated: (T, B) with ``T >= length - 1``.
+    A sampled window may run past the end of an episode, a termination or a time-out
+    (:func:`seqwm_jax.replay.sample`), so that the last steps of every episode start
+    windows as often as any other; the transition that ends the episode is real (its reward,
+    its true final observation), what follows is the next episode's and is masked out of
+    every loss term.
+    ended: (T, B) 1 where the episode ended (``Batch.ended``), with ``T >= length - 1``.
     """
-    cont = 1.0 - terminated[: length - 1]
-    return jnp.concatenate([jnp.ones_like(terminated[:1]), jnp.cumprod(cont, axis=0)], axis=0)
+    cont = 1.0 - ended[: length - 1]
+    return jnp.concatenate([jnp.ones_like(ended[:1]), jnp.cumprod(cont, axis=0)], axis=0)
 
 
 def masked_mean(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
@@ -89,19 +90,36 @@ def value_loss(wm: WorldModel, q_logits: jax.Array, td_target: jax.Array,
     return _discounted_mean(jnp.mean(ce, axis=0), rho, mask)
 
 
-def n_step_td_target(reward: jax.Array, terminated: jax.Array, bootstrap: jax.Array,
-                     gamma: float, n_step: int) -> jax.Array:
-    """n-step TD targets ``G_t`` for ``t = 0..H-1`` (SPEC §2.2):
+def _alive_before(ended: jax.Array, horizon: int, n_step: int) -> jax.Array:
+    """``(H, n, B)``: ``alive_{t,k} = prod_{l<k} (1 - end_{t+l})``, 1 while reward
+    ``r_{t+k}`` still belongs to the episode of ``t``. ended: (T, B), T = H + n - 1."""
+    idx = jnp.arange(horizon)[:, None] + jnp.arange(n_step)[None, :]  # (H, n)
+    alive = jnp.cumprod(1.0 - ended[idx], axis=1)
+    return jnp.concatenate([jnp.ones_like(alive[:, :1]), alive[:, :-1]], axis=1)
 
-        G_t = sum_{k<n} gamma^k  alive_{t,k} r_{t+k}  +  gamma^n  alive_{t,n} Q̄(z_{t+n}, ...)
-        alive_{t,k} = prod_{l<k} (1 - term_{t+l})
 
-    so a termination stops both later rewards and the bootstrap, while a time-out (term = 0)
-    bootstraps through the true final observation. With ``n_step = 1`` this is
+def bootstrap_steps(ended: jax.Array, horizon: int, n_step: int) -> jax.Array:
+    """``m_t = min(n, k + 1)`` for ``t = 0..H-1``, ``k`` the first step from ``t`` on whose
+    transition ends the episode: the number of rewards in ``G_t``, which bootstraps at
+    ``z_{t+m_t}`` (the true final observation after a time-out). ended: (T, B) -> (H, B) int32.
+    """
+    return jnp.sum(_alive_before(ended, horizon, n_step), axis=1).astype(jnp.int32)
+
+
+def n_step_td_target(reward: jax.Array, terminated: jax.Array, truncated: jax.Array,
+                     bootstrap: jax.Array, gamma: float, n_step: int) -> jax.Array:
+    """n-step TD targets ``G_t`` for ``t = 0..H-1`` (SPEC §2.2), truncated at the episode's end:
+
+        G_t = sum_{k<m_t} gamma^k r_{t+k}  +  gamma^{m_t} (1 - term_{t+m_t-1}) Q̄(z_{t+m_t}, ...)
+
+    with ``m_t`` of :func:`bootstrap_steps`: ``n`` when the episode goes on, fewer when it
+    ends inside the n steps. A termination stops both later rewards and the bootstrap; a
+    time-out stops the rewards and bootstraps from the true final observation (a time-out is
+    not a terminal state). With ``n_step = 1`` this is
     ``r_t + gamma (1 - term_t) Q̄(z_{t+1}, π(z_{t+1}), e_{t+1})``.
 
-    reward, terminated: (T, B) with ``T = H + n_step - 1``.
-    bootstrap: (H, B) target values at ``z_{t+n}`` (min of 2 random target heads).
+    reward, terminated, truncated: (T, B) with ``T = H + n_step - 1``.
+    bootstrap: (H, B) target values at ``z_{t+m_t}`` (min of 2 random target heads).
     Returns (H, B), detached.
     """
     horizon = bootstrap.shape[0]
@@ -109,12 +127,14 @@ def n_step_td_target(reward: jax.Array, terminated: jax.Array, bootstrap: jax.Ar
         raise ValueError(f"n_step_td_target: reward has {reward.shape[0]} steps, expected "
                          f"horizon + n_step - 1 = {horizon + n_step - 1}")
     idx = jnp.arange(horizon)[:, None] + jnp.arange(n_step)[None, :]  # (H, n)
-    r, cont = reward[idx], 1.0 - terminated[idx]  # (H, n, B)
-    alive = jnp.cumprod(cont, axis=1)  # prod_{l<=k}
-    alive_before = jnp.concatenate([jnp.ones_like(alive[:, :1]), alive[:, :-1]], axis=1)
-    disc = jnp.power(gamma, jnp.arange(n_step, dtype=jnp.float32))[None, :, None]
-    g = jnp.sum(disc * alive_before * r, axis=1) + gamma**n_step * alive[:, -1] * bootstrap
-    return jax.lax.stop_gradient(g)
+    alive_before = _alive_before(jnp.maximum(terminated, truncated), horizon, n_step)
+    powers = jnp.arange(n_step + 1, dtype=jnp.float32)[None, :, None]
+    disc = jnp.power(gamma, powers)  # (1, n+1, 1)
+    returns = jnp.sum(disc[:, :-1] * alive_before * reward[idx], axis=1)
+    goes_on = alive_before[:, -1] * (1.0 - jnp.maximum(terminated, truncated)[idx[:, -1]])
+    boot_weight = (gamma**n_step * goes_on  # no end within the n steps
+                   + jnp.sum(disc[:, 1:] * alive_before * truncated[idx], axis=1))  # time-out
+    return jax.lax.stop_gradient(returns + boot_weight * bootstrap)
 
 
 def actor_loss(log_prob: jax.Array, q: jax.Array, scale: jax.Array, entropy_coef: float,

@@ -5,17 +5,16 @@ environments, written one chunk of rows at a time (all envs step together). Each
 transition ``(o_t, a_t, r_t, term_t, end_t, o'_t)`` where ``o'_t`` is the *true* next observation
 (the env's ``info["final_obs"]``), so an episode's last transition never points at a reset
 observation. A sub-trajectory of ``T`` transitions starting at row ``r`` is valid when its rows
-are written, consecutive in time (it does not run over the write head) and no episode is
-*cut off by its time limit* before its last transition; sampling is uniform over all valid
-(row, env) starts.
+are written and consecutive in time (it does not run over the write head); sampling is uniform
+over all valid (row, env) starts.
 
-A window may run past a true termination: the update masks what follows it
-(:func:`seqwm_jax.losses.live_mask`). Were it refused, as time-outs are, the last ``T - 1``
-steps of every terminated episode would start no window, and with the paper's ``n_step = 20``
-the success that ends a PushBox episode would lie beyond the rollout horizon of every window
-that holds it: the reward model would never see it. A time-out, by contrast, needs its
-n-step returns bootstrapped at the final observation, which only the window's last
-transition provides.
+A window may run past the end of an episode, a termination or a time-out: the update masks
+what follows it (:func:`seqwm_jax.losses.live_mask`) and stops its n-step returns there
+(:func:`seqwm_jax.losses.n_step_td_target`, bootstrapping from the true final observation
+after a time-out). Were such windows refused, the last ``T - 1`` steps of every episode would
+start no window: with the paper's ``n_step = 20`` the success that ends a PushBox episode
+would lie beyond the rollout horizon of every window that holds it (the reward model would
+never see it), and the last 19 of every 150-step episode that times out would be in no loss.
 
 The env axis ``E`` is the natural axis to shard over devices.
 """
@@ -91,40 +90,28 @@ def insert(buffer: ReplayBuffer, chunk: Transitions) -> ReplayBuffer:
                         jnp.minimum(buffer.filled + size, buffer.rows))
 
 
-def valid_starts(buffer: ReplayBuffer, length: int) -> jax.Array:
-    """``(L, E)`` mask of rows that start a valid sub-trajectory of ``length`` transitions."""
-    rows = buffer.rows
-    oldest = (buffer.head - buffer.filled) % rows
-    age = (jnp.arange(rows) - oldest) % rows  # chronological position of each row
-    written = (age + length <= buffer.filled)[:, None]
-    # A time-out only at the window's last transition; terminations anywhere (module doc).
-    timeout = (buffer.data.end > 0) & (buffer.data.terminated == 0)
-    timeout_inside = jnp.zeros_like(timeout)
-    for offset in range(length - 1):  # static, small (horizon + n_step - 2)
-        timeout_inside |= jnp.roll(timeout, -offset, axis=0)
-    return written & ~timeout_inside
-
-
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int, length: int) -> Batch:
     """Samples ``batch_size`` sub-trajectories of ``length`` transitions, uniformly over the
-    valid starts, as a time-major :class:`~seqwm_jax.types.Batch`:
-    obs ``(length+1, B, n, O)``, action ``(length, B, n, A)``, reward/terminated ``(length, B)``.
+    valid starts (every written row that is ``length`` rows or more behind the write head, in
+    every env), as a time-major :class:`~seqwm_jax.types.Batch`:
+    obs ``(length+1, B, n, O)``, action ``(length, B, n, A)``, reward/terminated/truncated
+    ``(length, B)``.
 
     The caller must ensure a valid start exists (the trainer seeds the buffer with at least
-    one full window per env first); with none, the draw falls back to uniform over all rows.
+    one full window per env first); with none, windows start at the oldest row.
     """
-    mask = valid_starts(buffer, length).reshape(-1)
-    mask = jnp.where(mask.any(), mask, True).astype(jnp.float32)
-    # Inverse-CDF draw: O(L E + B log(L E)), unlike a categorical's O(B L E) Gumbel noise.
-    cdf = jnp.cumsum(mask)
-    u = jax.random.uniform(key, (batch_size,)) * cdf[-1]
-    flat = jnp.clip(jnp.searchsorted(cdf, u, side="right"), 0, mask.shape[0] - 1)
-    start, env = flat // buffer.num_envs, flat % buffer.num_envs
+    k_start, k_env = jax.random.split(key)
+    oldest = (buffer.head - buffer.filled) % buffer.rows
+    num_starts = jnp.maximum(buffer.filled - length + 1, 1)
+    age = jax.random.randint(k_start, (batch_size,), 0, num_starts)
+    start = (oldest + age) % buffer.rows
+    env = jax.random.randint(k_env, (batch_size,), 0, buffer.num_envs)
     rows = (start[None, :] + jnp.arange(length)[:, None]) % buffer.rows  # (T, B)
     take = lambda x: x[rows, env[None, :]]  # noqa: E731  (T, B, ...)
     d = buffer.data
-    # o_{t+1} is each transition's own next observation: the true final one after a
-    # termination inside the window, equal to the next row's o_t everywhere else.
+    # o_{t+1} is each transition's own next observation: the true final one where an episode
+    # ends inside the window, equal to the next row's o_t everywhere else.
     obs = jnp.concatenate([take(d.obs)[:1], take(d.next_obs)], axis=0)
-    return Batch(obs=obs, action=take(d.action), reward=take(d.reward),
-                 terminated=take(d.terminated))
+    terminated = take(d.terminated)
+    return Batch(obs=obs, action=take(d.action), reward=take(d.reward), terminated=terminated,
+                 truncated=take(d.end) * (1.0 - terminated))

@@ -152,11 +152,11 @@ class Trainer:
         self.discount = (cfg.update.discount if cfg.update.discount is not None
                          else discount_from_episode_length(self.spec.episode_length))
         self.window = cfg.update.horizon + cfg.update.n_step - 1
-        if self.window > self.spec.episode_length:  # no window would fit inside an episode
+        if self.window > self.spec.episode_length:  # every n-step target would be cut short
             raise ValueError(
                 f"UpdateConfig.horizon + n_step - 1 = {self.window} transitions exceed the "
                 f"episode length {self.spec.episode_length}: lower UpdateConfig.n_step")
-        # Seed at least one full window per env: before it, no sampled window is valid.
+        # Seed at least one full window per env: before it, no window can be sampled.
         self.seed_iters = max(math.ceil(tc.seed_steps / (tc.num_envs * tc.steps_per_iter)),
                               math.ceil(self.window / tc.steps_per_iter))
         self.rows = replay.buffer_rows(tc.buffer_size, tc.num_envs, tc.steps_per_iter)

@@ -42,24 +42,23 @@ def test_insert_wraps_and_counts():
         replay.insert(buf, _chunk(0, 3, 2))
 
 
-def test_windows_cross_terminations_but_not_time_outs_nor_the_write_head():
+def test_windows_cross_episode_ends_but_never_the_write_head():
     buf = replay.init(rows=8, num_envs=2, num_agents=1, obs_size=2, action_size=1)
     buf = replay.insert(buf, _chunk(0, 4, 2))
     buf = replay.insert(buf, _chunk(4, 4, 2, ends={(1, 0): "trunc", (1, 1): "term"}))  # time 5
     buf = replay.insert(buf, _chunk(8, 4, 2))  # rows 0..3 now hold times 8..11
-    valid = np.asarray(replay.valid_starts(buf, 3))
-    # Chronological times 4..11 are stored; windows of 3 may start at times 4..9, must not hold
-    # a time-out before their last transition (env 0's at time 5) and must not run over the
-    # head (time 11+). Env 1's termination at time 5 may lie anywhere in a window.
-    times = np.asarray(buf.data.reward)
-    for r in range(8):
-        for e in range(2):
-            t0 = int(times[r, e])
-            cut_off = e == 0 and 5 in (t0, t0 + 1)
-            assert valid[r, e] == (t0 <= 9 and not cut_off), (r, e, t0)
+    # Chronological times 4..11 are stored; windows of 3 start at times 4..9 (never running
+    # over the head, time 11+), in both envs, across the time-out and the termination alike.
+    batch = replay.sample(buf, jax.random.key(1), 1024, 3)
+    t = np.asarray(batch.reward)
+    assert set(t[0].astype(int)) == set(range(4, 10))
+    np.testing.assert_array_equal(t, t[:1] + np.arange(3)[:, None])  # consecutive in time
+    empty = replay.init(rows=8, num_envs=2, num_agents=1, obs_size=2, action_size=1)
+    short = replay.insert(empty, _chunk(0, 4, 2))  # 4 rows: windows of 5 cannot start yet
+    np.testing.assert_array_equal(replay.sample(short, jax.random.key(2), 8, 5).reward[0], 0)
 
 
-def test_sampled_windows_are_consecutive_and_hold_the_true_final_obs():
+def test_sampled_windows_hold_the_true_final_obs_and_the_kind_of_each_end():
     buf = replay.init(rows=16, num_envs=3, num_agents=1, obs_size=2, action_size=1)
     buf = replay.insert(buf, _chunk(0, 8, 3, ends={(3, 0): "trunc", (5, 2): "term"}))
     batch = replay.sample(buf, jax.random.key(0), 512, 3)
@@ -67,17 +66,16 @@ def test_sampled_windows_are_consecutive_and_hold_the_true_final_obs():
     obs = np.asarray(batch.obs[:, :, 0])
     t, env = obs[..., 0], obs[0, :, 1]
     t0 = t[0].astype(int)
-    term = np.asarray(batch.terminated)
+    term, trunc = np.asarray(batch.terminated), np.asarray(batch.truncated)
     for h in range(3):
         # o_{h+1} is transition h's own next observation: the true final one (-1000 - time)
         # where an episode ends at h, the next time step everywhere else.
-        ends_at_h = ((t0 + h == 3) & (env == 0)) | ((t0 + h == 5) & (env == 2))
-        np.testing.assert_array_equal(t[h + 1], np.where(ends_at_h, -1000.0 - (t0 + h),
-                                                         t0 + h + 1))
-        np.testing.assert_array_equal(term[h], ((t0 + h == 5) & (env == 2)).astype(np.float32))
-    # Env 0's time-out only at a window's last transition; env 2's termination anywhere.
-    assert not np.any((env == 0) & np.isin(t0, [2, 3]))
-    assert np.any((env == 2) & (t0 == 3)) and np.any((env == 2) & (t0 == 5))
-    # Every valid (start, env) is drawn: 3 envs x 6 starts minus env 0's two cut-off ones.
+        cut_at_h, term_at_h = (t0 + h == 3) & (env == 0), (t0 + h == 5) & (env == 2)
+        np.testing.assert_array_equal(t[h + 1], np.where(cut_at_h | term_at_h,
+                                                         -1000.0 - (t0 + h), t0 + h + 1))
+        np.testing.assert_array_equal(term[h], term_at_h.astype(np.float32))
+        np.testing.assert_array_equal(trunc[h], cut_at_h.astype(np.float32))
+    np.testing.assert_array_equal(batch.ended, np.maximum(term, trunc))
+    # Every (start, env) is drawn: 3 envs x 6 starts, the time-out and termination inside.
     starts = set(zip(t0, env.astype(int), strict=True))
-    assert len(starts) == 18 - 2
+    assert len(starts) == 18

@@ -28,8 +28,8 @@ def cfg(tmp_path_factory):
     return preset("smoke", task="rendezvous").with_(**{
         "train.log_dir": log_dir, "train.total_env_steps": TOTAL, "train.eval_every": TOTAL,
         "train.checkpoint_every": TOTAL, "train.seed_steps": 800, "train.num_seeds": 2,
-        # The toy's 25-step episodes leave a 22-transition window (default n_step 20) only 4
-        # starts per episode; the learning check is calibrated with one-step targets.
+        # The toy's 25-step episodes would cut nearly every 20-step target (the default) short
+        # at the time-out; the learning check is calibrated with one-step targets.
         "update.n_step": 1,
     })
 

@@ -54,7 +54,8 @@ def simulate(rng: np.random.Generator, batch: int, steps: int = T) -> Batch:
                     np.concatenate([st[:, :, 1], st[:, :, 0]], -1)], axis=2)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return Batch(obs=f32(obs), action=f32(a), reward=f32(np.stack(rewards)),
-                 terminated=jnp.zeros((steps, batch), jnp.float32))
+                 terminated=jnp.zeros((steps, batch), jnp.float32),
+                 truncated=jnp.zeros((steps, batch), jnp.float32))
 
 
 @functools.cache
@@ -103,17 +104,39 @@ def key_with_first_agent(first: int) -> jax.Array:
 # ----------------------------------------------------------------------- loss terms
 def test_n_step_td_target_hand_computed():
     reward = jnp.array([[1.0], [2.0], [3.0], [4.0]])  # T = 4 = H + n - 1 with H = 2, n = 3
-    boot = jnp.array([[10.0], [20.0]])  # target values at z_{t+3}
+    boot = jnp.array([[10.0], [20.0]])  # target values at z_{t+m_t}
     none = jnp.zeros((4, 1))
-    g = losses.n_step_td_target(reward, none, boot, 0.5, 3)  # a time-out bootstraps
+    g = losses.n_step_td_target(reward, none, none, boot, 0.5, 3)
     np.testing.assert_allclose(g[:, 0], [1 + 1 + 0.75 + 1.25, 2 + 1.5 + 1 + 2.5])
     term = none.at[2].set(1.0)  # o_3 terminal: no reward after it, no bootstrap through it
-    g = losses.n_step_td_target(reward, term, boot, 0.5, 3)
+    g = losses.n_step_td_target(reward, term, none, boot, 0.5, 3)
     np.testing.assert_allclose(g[:, 0], [1 + 1 + 0.75, 2 + 1.5])
-    g1 = losses.n_step_td_target(reward[:2], jnp.array([[0.0], [1.0]]), boot, 0.9, 1)
+    cut = none.at[1].set(1.0)  # a time-out at t = 1: no reward after it, bootstrap at o_2
+    g = losses.n_step_td_target(reward, none, cut, boot, 0.5, 3)
+    np.testing.assert_allclose(g[:, 0], [1 + 1 + 0.25 * 10, 2 + 0.5 * 20])
+    g1 = losses.n_step_td_target(reward[:2], jnp.array([[0.0], [1.0]]), none[:2], boot, 0.9, 1)
     np.testing.assert_allclose(g1[:, 0], [1 + 0.9 * 10, 2])
     with pytest.raises(ValueError, match="horizon \\+ n_step - 1"):
-        losses.n_step_td_target(reward, none, boot, 0.5, 1)
+        losses.n_step_td_target(reward, none, none, boot, 0.5, 1)
+
+
+def test_bootstrap_steps_and_policy_observations_stop_at_the_episode_end():
+    h, n, b = 2, 3, 3
+    ended = np.zeros((h + n - 1, b), np.float32)
+    ended[1, 1] = 1.0  # sample 1's episode ends at t = 1; sample 2's at t = 3 (after G_1's n)
+    ended[3, 2] = 1.0
+    m = losses.bootstrap_steps(jnp.asarray(ended), h, n)
+    np.testing.assert_array_equal(m, [[3, 2, 3], [3, 1, 3]])
+    obs = jnp.broadcast_to(jnp.arange(h + n, dtype=jnp.float32)[:, None, None, None],
+                           (h + n, b, 2, 1))  # o_t = t
+    zeros = jnp.zeros((h + n - 1, b))
+    batch = Batch(obs=obs, action=jnp.zeros((h + n - 1, b, 2, 1)), reward=zeros,
+                  terminated=zeros, truncated=jnp.asarray(ended))
+    times = A.policy_observations(batch, h, n)[..., 0, 0]  # (P, B): the time of each obs
+    assert times.shape == (A.num_policy_times(h, n), b)
+    np.testing.assert_array_equal(times, [[0, 0, 0], [1, 1, 1], [2, 2, 2],
+                                          [3, 2, 3], [4, 2, 4]])
+    np.testing.assert_array_equal(A.policy_observations(batch, h, 1), obs[: h + 1])
 
 
 def test_rollout_losses_and_actor_loss_hand_computed():
@@ -129,7 +152,7 @@ def test_rollout_losses_and_actor_loss_hand_computed():
                                ((-0.1 - 2.0) + 0.5 * (-0.1 - 4.0)) / 2, rtol=1e-6)
 
 
-def test_live_mask_removes_the_steps_after_a_termination():
+def test_live_mask_removes_the_steps_after_an_episode_end():
     term = jnp.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # (T=3, B=3)
     np.testing.assert_array_equal(losses.live_mask(term, 4),
                                   [[1, 1, 1], [1, 0, 1], [0, 0, 1], [0, 0, 1]])
@@ -148,10 +171,7 @@ def test_q_scale_is_running_5_95_percentile_range():
     np.testing.assert_allclose(losses.update_q_scale(jnp.array(3.0), small, 0.5), 2.0)
 
 
-def test_policy_times_and_batch_shape_errors(state0, batch):
-    assert A.policy_times(3, 1) == (0, 1, 2, 3)
-    assert A.policy_times(3, 5) == (0, 1, 2, 3, 5, 6, 7)
-    assert A.policy_times(3, 2) == (0, 1, 2, 3, 4)
+def test_batch_shape_errors(state0, batch):
     short = jax.tree.map(lambda x: x[:-1], batch)
     with pytest.raises(ValueError, match="Batch.obs"):
         run("seq", state0, short, jax.random.key(0))
@@ -252,26 +272,28 @@ def test_an_agent_update_sees_only_its_predecessors(state0, batch):
                 == same, (first, mode)
 
 
-def test_what_follows_a_termination_never_reaches_the_update(state0, batch):
-    """A window may run past a termination (the replay buffer lets it); whatever the next
-    episode put after it (observations, actions, rewards, terminations) must not change the
-    update. Terminations at steps 0, 1 and 2 of a third of the samples each, the rest live."""
+@pytest.mark.parametrize("end", ["terminated", "truncated"])
+def test_what_follows_an_episode_end_never_reaches_the_update(state0, batch, end):
+    """A window may run past the end of an episode, a termination or a time-out (the replay
+    buffer lets it); whatever the next episode put after it (observations, actions, rewards,
+    ends) must not change the update. The episode ends at steps 0, 1 and 2 of a third of the
+    samples each, the rest go on."""
     b = UCFG.batch_size
-    k = np.arange(b) % 6  # k < 3: terminates at step k; k >= 3: no termination
-    term = (np.arange(T)[:, None] == k[None, :]).astype(np.float32)  # (T, B)
+    k = np.arange(b) % 6  # k < 3: ends at step k; k >= 3: goes on
+    ended = jnp.asarray((np.arange(T)[:, None] == k[None, :]).astype(np.float32))  # (T, B)
     after = np.arange(T + 1)[:, None] > k[None, :] + 1  # obs beyond the true final o_{k+1}
-    ended = jnp.asarray(term)
-    base = batch.replace(terminated=ended)
+    base = batch.replace(**{end: ended})
     rng = np.random.default_rng(9)
     junk = lambda x, m: jnp.where(jnp.asarray(m).reshape(m.shape + (1,) * (x.ndim - 2)),  # noqa: E731
                                   jnp.asarray(rng.normal(0, 3, x.shape), x.dtype), x)
     cut = (k < 3)[None, :]
-    later = np.arange(T)[:, None] > k[None, :]  # transitions after the terminal one
+    later = np.arange(T)[:, None] > k[None, :]  # transitions after the last one
+    flags = lambda x: jnp.where(jnp.asarray(later & cut),  # noqa: E731
+                                jnp.asarray(rng.integers(0, 2, ended.shape), jnp.float32), x)
     noisy = base.replace(
         obs=junk(base.obs, after & cut), action=junk(base.action, later & cut),
-        reward=junk(base.reward, later & cut),
-        terminated=jnp.where(jnp.asarray(later & cut),
-                             jnp.asarray(rng.integers(0, 2, term.shape), jnp.float32), ended))
+        reward=junk(base.reward, later & cut), terminated=flags(base.terminated),
+        truncated=flags(base.truncated))
     key = jax.random.key(3)
     s_base, m_base = run("seq", state0, base, key)
     s_noisy, m_noisy = run("seq", state0, noisy, key)

@@ -21,7 +21,8 @@ def _batch(key, first_agent_actions=None):
     if first_agent_actions is not None:
         action = action.at[:, :, 0].set(first_agent_actions)
     return Batch(obs=jax.random.normal(k_obs, (H + 1, B, 2, 6)), action=action,
-                 reward=jax.random.normal(k_rew, (H, B)), terminated=jnp.zeros((H, B)))
+                 reward=jax.random.normal(k_rew, (H, B)), terminated=jnp.zeros((H, B)),
+                 truncated=jnp.zeros((H, B)))
 
 
 @pytest.mark.parametrize("mode", ["seq", "dec"])

@@ -64,7 +64,8 @@ def batch():
     t = UCFG.horizon + UCFG.n_step - 1
     return Batch(obs=jax.random.normal(k[0], (t + 1, B, 3, 5)),
                  action=jax.random.uniform(k[1], (t, B, 3, 2), minval=-1, maxval=1),
-                 reward=jax.random.normal(k[2], (t, B)), terminated=jnp.zeros((t, B)))
+                 reward=jax.random.normal(k[2], (t, B)), terminated=jnp.zeros((t, B)),
+                 truncated=jnp.zeros((t, B)))
 
 
 def changed(batch: Batch, agent: int) -> Batch:
@@ -142,7 +143,7 @@ def test_message_slots_hold_predicted_latents_and_actions(team, batch):
     np.testing.assert_allclose(msgs.rollout.latent, latents[1:], atol=1e-6)
     np.testing.assert_array_equal(msgs.rollout.action, batch.action[:H])
     np.testing.assert_array_equal(msgs.rollout.mask, 1.0)
-    num_pi = len(A.policy_times(UCFG.horizon, UCFG.n_step))
+    num_pi = A.num_policy_times(UCFG.horizon, UCFG.n_step)
     assert msgs.policy.latent.shape == (num_pi, B, 3, 16)
     np.testing.assert_allclose(msgs.policy.latent.reshape(num_pi, B, 3, 2, 8).sum(-1), 1.0,
                                atol=1e-5)  # SimNorm-ed predicted latents
