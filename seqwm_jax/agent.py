@@ -446,8 +446,8 @@ def build_messages(wm: WorldModel, ucfg: UpdateConfig, params: Params, batch: Ba
         e_roll, e_pi = receive(msgs, visible_slots(wm, order, agent), k_recv,
                                ucfg.comm_drop_prob)
         z_pi = wm.encode(p, _take_agent(obs_pi, agent))
-        return _broadcast(wm, p, _take_agent(batch.obs[0], agent, 1), actions, z_pi,
-                          message.as_input(e_roll),
+        obs0 = _take_agent(batch.obs[0], agent, 1)
+        return _broadcast(wm, p, obs0, actions, z_pi, message.as_input(e_roll),
                           message.as_input(e_pi), msgs, agent, k_pi), None
 
     keys = jax.random.split(k_agents, wm.spec.num_agents)
@@ -508,8 +508,9 @@ def _actor_loss(wm: WorldModel, ucfg: UpdateConfig, actor: Params, critic: Param
     new_scale = losses.update_q_scale(scale, q[0], ucfg.tau)
     loss = losses.actor_loss(info["log_prob"], q, new_scale, ucfg.entropy_coef, ucfg.rho,
                              live)
-    return loss, {"actor_loss": loss, "actor_q": jnp.mean(q),
-                  "entropy": -jnp.mean(info["log_prob"]), "q_scale": new_scale}
+    return loss, {"actor_loss": loss, "actor_q": losses.masked_mean(q, live, None),
+                  "entropy": -losses.masked_mean(info["log_prob"], live, None),
+                  "q_scale": new_scale}
 
 
 def _agent_inputs(wm: WorldModel, ucfg: UpdateConfig, batch: Batch, msgs: TeamMessages,
@@ -551,7 +552,7 @@ def agent_losses(wm: WorldModel, ucfg: UpdateConfig, p: Params, target_critic: P
                          dropout_key)
     _, actor_out = _actor_loss(wm, ucfg, p["actor"], p["critic"], z_pi[actor_s],
                                x["e_pi"][actor_s], live, q_scale, k_actor)
-    return {**out, **actor_out, "td_target": jnp.mean(td)}
+    return {**out, **actor_out, "td_target": losses.masked_mean(td, live[:-1], None)}
 
 
 # ------------------------------------------------------------------ the update
@@ -644,7 +645,7 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
 
     metrics = {
         **m_out, **{k: v for k, v in a_out.items() if k != "q_scale"},
-        "q_scale": carry.q_scale[agent], "td_target": jnp.mean(td),
+        "q_scale": carry.q_scale[agent], "td_target": losses.masked_mean(td, live[:-1], None),
         "model_grad_norm": _global_norm(flat_mg),
         "actor_grad_norm": _global_norm(flat_ag),
         "skipped": 1.0 - ok.astype(jnp.float32),

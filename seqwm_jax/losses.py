@@ -38,9 +38,10 @@ def live_mask(ended: jax.Array, length: int) -> jax.Array:
     return jnp.concatenate([jnp.ones_like(ended[:1]), jnp.cumprod(cont, axis=0)], axis=0)
 
 
-def masked_mean(x: jax.Array, mask: jax.Array, axis: int) -> jax.Array:
-    """Mean of ``x`` over ``axis`` at the entries where ``mask`` is 1 (0 where none is);
-    ``mask`` broadcasts against ``x``. For diagnostics over live steps (:func:`live_mask`)."""
+def masked_mean(x: jax.Array, mask: jax.Array, axis: int | None) -> jax.Array:
+    """Mean of ``x`` over ``axis`` (None: all) at the entries where ``mask`` is 1 (0 where
+    none is); ``mask`` broadcasts against ``x``. For diagnostics over live steps
+    (:func:`live_mask`)."""
     return jnp.sum(x * mask, axis=axis) / jnp.maximum(jnp.sum(mask, axis=axis), 1.0)
 
 

@@ -297,7 +297,8 @@ def test_what_follows_an_episode_end_never_reaches_the_update(state0, batch, end
     key = jax.random.key(3)
     s_base, m_base = run("seq", state0, base, key)
     s_noisy, m_noisy = run("seq", state0, noisy, key)
-    for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss"):
+    for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss", "td_target",
+                 "actor_q", "entropy"):  # the diagnostics too are means over live steps
         np.testing.assert_allclose(m_noisy[name], m_base[name], rtol=1e-5, err_msg=name)
     for x, y in zip(jax.tree.leaves(s_base.params), jax.tree.leaves(s_noisy.params), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
