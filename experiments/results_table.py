@@ -6,7 +6,8 @@ The table gives the final success and return (mean and a 95% normal interval ove
 the first evaluation at which the seeds' mean success reached 0.9; the figures show success
 and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A second table
 compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
-finished by a common env step, which also covers runs that stopped before an evaluation.
+finished by a common env step, which also covers runs that stopped before an evaluation
+(committed gzipped, ``metrics.csv.gz``, where they are large; either form is read).
 A third gives each seed's training-episode success over the last third of its run and counts
 the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` prints, per seed of one
 setting and per third of its run, the training episodes' reward terms and counters
@@ -34,9 +35,15 @@ Runs = list[list[dict[str, float]]]  # per seed, its evaluation rows
 
 
 def load_groups(results: str, csv_name: str = "eval.csv") -> dict[str, Runs]:
+    """Every setting's per-seed rows of ``csv_name``, read from ``csv_name`` or, where only
+    that exists, its gzip ``csv_name.gz`` (how the large ``metrics.csv`` files are committed)."""
     groups: dict[str, Runs] = defaultdict(list)
-    for path in sorted(glob.glob(os.path.join(results, "*", "seed*", csv_name))):
-        groups[os.path.basename(os.path.dirname(os.path.dirname(path)))].append(read_csv(path))
+    for seed_dir in sorted(glob.glob(os.path.join(results, "*", "seed*"))):
+        path = os.path.join(seed_dir, csv_name)
+        if not os.path.exists(path):
+            path += ".gz"
+        if os.path.exists(path):
+            groups[os.path.basename(os.path.dirname(seed_dir))].append(read_csv(path))
     return dict(groups)
 
 

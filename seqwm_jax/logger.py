@@ -7,6 +7,7 @@ Files under the run directory: ``metrics.csv`` (every iteration), ``eval.csv`` (
 from __future__ import annotations
 
 import csv
+import gzip
 import os
 import sys
 import time
@@ -36,7 +37,9 @@ class CsvLog:
 
 
 def read_csv(path: str) -> list[dict[str, float]]:
-    with open(path) as f:
+    """The rows of a numeric CSV as dicts (empty cells left out); ``*.gz`` is read as gzip
+    (the committed training logs under ``experiments/results`` are compressed)."""
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
 
 

@@ -1,6 +1,7 @@
 """experiments/results_table.py on hand-made CSVs: the numbers RESULTS.md is built from."""
 
 import csv
+import gzip
 import os
 
 import numpy as np
@@ -53,6 +54,15 @@ def test_training_table_weights_episodes_up_to_the_step(results):
     assert rates == pytest.approx([(k + 4) / 8 for k in range(3)])
     assert "| task_card | 3 | 24 |" in rt.training_table(groups, 150)
     assert "task_card" not in rt.training_table(groups, 10_000)  # no seed got that far
+
+
+def test_gzipped_metrics_read_as_the_plain_csv(results):
+    plain = rt.load_groups(results, "metrics.csv")
+    seed0 = os.path.join(results, "task_card", "seed0", "metrics.csv")
+    with open(seed0, "rb") as f, gzip.open(seed0 + ".gz", "wb") as g:
+        g.write(f.read())
+    os.remove(seed0)
+    assert rt.load_groups(results, "metrics.csv") == plain
 
 
 def test_late_table_counts_the_seeds_stuck_in_the_last_third(results):
