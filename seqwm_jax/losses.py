@@ -128,11 +128,12 @@ def n_step_td_target(reward: jax.Array, terminated: jax.Array, truncated: jax.Ar
         raise ValueError(f"n_step_td_target: reward has {reward.shape[0]} steps, expected "
                          f"horizon + n_step - 1 = {horizon + n_step - 1}")
     idx = jnp.arange(horizon)[:, None] + jnp.arange(n_step)[None, :]  # (H, n)
-    alive_before = _alive_before(jnp.maximum(terminated, truncated), horizon, n_step)
+    ended = jnp.maximum(terminated, truncated)
+    alive_before = _alive_before(ended, horizon, n_step)
     powers = jnp.arange(n_step + 1, dtype=jnp.float32)[None, :, None]
     disc = jnp.power(gamma, powers)  # (1, n+1, 1)
     returns = jnp.sum(disc[:, :-1] * alive_before * reward[idx], axis=1)
-    goes_on = alive_before[:, -1] * (1.0 - jnp.maximum(terminated, truncated)[idx[:, -1]])
+    goes_on = alive_before[:, -1] * (1.0 - ended[idx[:, -1]])
     boot_weight = (gamma**n_step * goes_on  # no end within the n steps
                    + jnp.sum(disc[:, 1:] * alive_before * truncated[idx], axis=1))  # time-out
     return jax.lax.stop_gradient(returns + boot_weight * bootstrap)
