@@ -170,6 +170,9 @@ class Trainer:
                                  in_shardings=(self.state_sharding, rep),
                                  out_shardings=(self.state_sharding, rep))
         self.evaluate = jax.jit(self._evaluate_seeds)
+        # One program, written straight into its shards: run eagerly, the init dispatched
+        # hundreds of small ops, each compiled alone (16 s of the toy trainer's 2-core start).
+        self._init_jit = jax.jit(self._init_seeds, out_shardings=self.state_sharding)
         self.traces = 0  # incremented at trace time: the retrace test reads it
 
     def _precision(self):
@@ -205,7 +208,7 @@ class Trainer:
 
     def init(self, key: jax.Array) -> TrainState:
         """Fresh agents, planner states, envs and empty buffers of every seed, on the mesh."""
-        return jax.device_put(self._init_seeds(key), self.state_sharding)
+        return self._init_jit(key)
 
     def seed_keys(self, key: jax.Array) -> jax.Array:
         """(S,) keys: run k of any multi-seed job draws from ``fold_in(key, k)``."""
