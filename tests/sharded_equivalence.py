@@ -11,7 +11,10 @@ import json
 import os
 import sys
 
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+# Backend optimisation off: this test is two compilations of the trainer's iteration and
+# four runs of it, so compiling ~2x faster wins over running ~3x slower (148 s -> ~80 s).
+os.environ["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 "
+                           "--xla_backend_optimization_level=0")
 os.environ["JAX_PLATFORMS"] = "cpu"
 sys.path.insert(0, os.path.dirname(__file__))
 

@@ -138,7 +138,9 @@ def test_truncated_episodes_store_the_true_final_observation(cfg, trainer):
 def test_mismatched_checkpoint_names_the_file(cfg, trainer, full_run, tmp_path):
     bigger = preset("smoke", task="rendezvous").with_(**{"model.latent_dim": 64})
     other = Trainer(bigger, lambda auto_reset: Rendezvous(auto_reset=auto_reset))
-    template = other.init(jax.random.key(0))
+    # The restore only compares names, shapes and dtypes: a traced template, nothing compiled.
+    template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype),
+                            jax.eval_shape(other.init, jax.random.key(0)))
     with pytest.raises(checkpoint.CheckpointError, match="checkpoints"):
         checkpoint.restore(full_run["run_dir"], template)
 
@@ -157,14 +159,17 @@ def test_evaluation_and_planner_sweep_play_the_same_episodes(cfg, trainer):
     # (MJX states only): the same parameters and key give the same episodes.
     from experiments.planner_sweep import make_evaluation
 
-    params = jax.tree.map(lambda x: x[0], trainer.init(jax.random.key(1)).agent.params)
-    key, n = jax.random.key(7), cfg.train.eval_episodes
-    summary = jax.jit(trainer._evaluate)(params, key)
-    sweep = make_evaluation(trainer, cfg.planner, n)(params, key)
-    np.testing.assert_allclose(float(summary["eval/return"]), float(np.mean(sweep["return"])),
+    # The trainer's evaluation of both seeds (compiled by `full_run`'s module) against the
+    # sweep's of seed 0 alone.
+    params = trainer.init(jax.random.key(1)).agent.params
+    keys = jax.random.split(jax.random.key(7), 2)
+    summary = jax.tree.map(lambda x: float(x[0]), trainer.evaluate(params, keys))
+    seed0 = jax.tree.map(lambda x: x[0], params)
+    sweep = make_evaluation(trainer, cfg.planner, cfg.train.eval_episodes)(seed0, keys[0])
+    np.testing.assert_allclose(summary["eval/return"], float(np.mean(sweep["return"])),
                                rtol=1e-5)
-    assert float(summary["eval/success"]) == float(np.mean(sweep["success"]))
-    assert float(summary["eval/length"]) == trainer.spec.episode_length
+    assert summary["eval/success"] == float(np.mean(sweep["success"]))
+    assert summary["eval/length"] == trainer.spec.episode_length
     np.testing.assert_array_equal(sweep["length"], trainer.spec.episode_length)
     np.testing.assert_array_equal(sweep["agent_steps"],
                                   trainer.spec.episode_length * trainer.spec.num_agents)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FAST_COMPILE
 
 from seqwm_jax import agent as A
 from seqwm_jax import message
@@ -47,8 +48,9 @@ def fns(mode: str):
 
     # One compiled program for values and gradients w.r.t. both the agent's parameters and the
     # parameters that built its messages (their sum is the gradient when the two are tied).
-    return {"wm": wm, "rollout": jax.jit(rollout),
-            "losses": jax.jit(jax.value_and_grad(losses, argnums=(0, 1), has_aux=True)),
+    return {"wm": wm, "rollout": jax.jit(rollout, compiler_options=FAST_COMPILE),
+            "losses": jax.jit(jax.value_and_grad(losses, argnums=(0, 1), has_aux=True),
+                              compiler_options=FAST_COMPILE),
             "raw_rollout": rollout}
 
 
