@@ -1,0 +1,174 @@
+"""Critic calibration of a trained team: its Q against the returns its planner then realises.
+
+MPPI scores a plan by its H model rewards plus ``γ^H Q`` at the horizon's end (paper Eq. 4),
+so a biased critic biases every plan; an n-step target (``UpdateConfig.n_step``) trades the
+critic's bias for variance. This plays evaluation episodes of run ``K`` of a training job
+(the trainer's evaluation: the planner's mean actions, agents in index order) and compares,
+at every step t of an episode, each agent's critic at the executed actions
+
+    Q_i(E_i(o_t), a_t^i, e_t^i)    (the mean of 2 random heads, as the planner reads it; e:
+                                    agent i's predecessors' messages along the executed
+                                    actions, built as in training)
+
+with the discounted return the team realised from t on, ``G_t = Σ_k γ^k r_{t+k}`` up to the
+episode's end. The planner, not the actor, acts after t, so this is the error of the value
+the planner adds at its horizon's end. Beyond a time-out the return is unknown: a step counts
+only when the unknown tail weighs ``γ^(T_end + 1 − t) <= --max-tail`` or its episode
+terminated. Reported per position in the order and per episode outcome: mean Q, mean G, bias
+Q − G, mean |Q − G| and the Q–G correlation.
+
+    python -m experiments.value_error RUN_DIR [--seed-index K] [--episodes 32]
+        [--max-tail 0.05] [--out RUN_DIR/value_error_seedK.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.rollout import team_params
+from experiments.wm_error import open_loop_predictions
+from seqwm_jax.config import UpdateConfig
+from seqwm_jax.evaluation import planner_episode
+from seqwm_jax.train import Trainer, load_config
+from seqwm_jax.types import Batch
+from seqwm_jax.world_model import WorldModel
+
+
+def realised_returns(reward: jax.Array, ended: jax.Array, gamma: float) -> jax.Array:
+    """``G_t = r_t + γ (1 − end_t) G_{t+1}``, (T,) -> (T,): the discounted return to the
+    first episode end at or after t (nothing is added beyond an end)."""
+    def back(g_next, x):
+        r, end = x
+        g = r + gamma * (1.0 - end) * g_next
+        return g, g
+
+    _, g = jax.lax.scan(back, jnp.zeros(()), (reward, ended), reverse=True)
+    return g
+
+
+def unknown_tail(terminated: jax.Array, alive: jax.Array, gamma: float) -> jax.Array:
+    """(T,) weight ``γ^(T_end + 1 − t)`` of the return beyond the episode's last alive step
+    ``T_end``, for the alive steps of one episode: 0 if the episode terminated there (nothing
+    follows a termination), else the discount of the missing time-out tail."""
+    t = jnp.arange(alive.shape[0])
+    last = jnp.sum(alive) - 1  # alive is 1 up to and including the ending step
+    ends_by_termination = jnp.sum(alive * terminated) > 0
+    weight = gamma ** (last + 1 - t).astype(jnp.float32)
+    return jnp.where(ends_by_termination, 0.0, weight) * alive
+
+
+def play(trainer: Trainer, params: Any, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
+    """``episodes`` evaluation episodes: obs (E, T+1, n, O) (reset, then each step's next
+    observation: the evaluation env does not auto-reset), action (E, T, n, A) and
+    reward/terminated/truncated/success/alive (E, T)."""
+    def emit(state, acts, info):
+        return {"next_obs": state.obs, "action": acts, "reward": state.reward,
+                "terminated": state.done, "truncated": state.truncated,
+                "success": state.info["success"]}
+
+    def episode(p, k):
+        first, steps = planner_episode(trainer.eval_env, trainer.wm, trainer.cfg.planner, p, k,
+                                       length=trainer.spec.episode_length,
+                                       discount=trainer.discount, emit=emit)
+        obs = jnp.concatenate([first.obs[None], steps.pop("next_obs")])
+        return {**steps, "obs": obs}
+
+    return jax.jit(jax.vmap(episode, in_axes=(None, 0)))(params, jax.random.split(key, episodes))
+
+
+def critic_values(wm: WorldModel, ucfg: UpdateConfig, params: Any,
+                  steps: dict[str, jax.Array], key: jax.Array) -> jax.Array:
+    """Every agent's Q at every executed step, (n, E, T) by position in the index order: one
+    horizon-1 window per step, its messages built as the update builds them."""
+    e, t = steps["reward"].shape
+    flat = lambda x: x.reshape(e * t, *x.shape[2:])  # noqa: E731
+    batch = Batch(obs=jnp.stack([flat(steps["obs"][:, :-1]), flat(steps["obs"][:, 1:])]),
+                  action=flat(steps["action"])[None], reward=flat(steps["reward"])[None],
+                  terminated=flat(steps["terminated"])[None],
+                  truncated=flat(steps["truncated"])[None])
+    ucfg = dataclasses.replace(ucfg, batch_size=e * t)
+    order = jnp.arange(wm.spec.num_agents)
+    q = jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
+                                                              key)["q"]
+    return q.reshape(-1, e, t)
+
+
+def calibration(q: np.ndarray, g: np.ndarray, keep: np.ndarray) -> dict[str, float]:
+    """Q against G over the ``keep`` steps: means, bias, mean absolute error, correlation."""
+    q, g = q[keep], g[keep]
+    corr = float(np.corrcoef(q, g)[0, 1]) if q.size > 1 and q.std() > 0 and g.std() > 0 else None
+    return {"steps": int(q.size), "mean_q": float(q.mean()), "mean_g": float(g.mean()),
+            "bias": float((q - g).mean()), "mae": float(np.abs(q - g).mean()), "corr": corr}
+
+
+def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
+            max_tail: float) -> dict[str, Any]:
+    """The calibration rows of one team (module docstring)."""
+    k_play, k_q = jax.random.split(key)
+    steps = play(trainer, params, k_play, episodes)
+    ended = jnp.maximum(steps["terminated"], steps["truncated"])
+    g = jax.vmap(realised_returns, in_axes=(0, 0, None))(steps["reward"], ended,
+                                                         trainer.discount)
+    tail = jax.vmap(unknown_tail, in_axes=(0, 0, None))(steps["terminated"], steps["alive"],
+                                                        trainer.discount)
+    q = np.asarray(critic_values(trainer.wm, trainer.cfg.update, params, steps, k_q))
+    g, alive = np.asarray(g), np.asarray(steps["alive"]) > 0
+    exact = alive & (np.asarray(tail) <= max_tail)
+    succeeded = (np.asarray(steps["success"]) * alive).max(axis=1, keepdims=True) > 0
+    rows = []
+    for pos in range(q.shape[0]):
+        for outcome, mask in (("all", exact), ("success", exact & succeeded),
+                              ("failure", exact & ~succeeded)):
+            if mask.any():
+                rows.append({"position": pos, "episodes": outcome,
+                             **calibration(q[pos], g, mask)})
+    return {"success": float(succeeded.mean()), "gamma": trainer.discount,
+            "alive_steps": int(alive.sum()), "exact_steps": int(exact.sum()), "rows": rows}
+
+
+def markdown(rows: list[dict]) -> str:
+    cols = ["position", "episodes", "steps", "mean_q", "mean_g", "bias", "mae", "corr"]
+    fmt = lambda v: "–" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
+    lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
+    return "\n".join(lines + ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows])
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--seed-index", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=32)
+    parser.add_argument("--max-tail", type=float, default=0.05,
+                        help="largest weight of an unknown time-out tail for a step to count")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes")
+    parser.add_argument("--out", help="JSON path (default RUN_DIR/value_error_seed<K>.json)")
+    args = parser.parse_args(argv)
+    if not 0.0 <= args.max_tail <= 1.0:
+        parser.error(f"--max-tail must be in [0, 1], got {args.max_tail}")
+    cfg = load_config(args.run_dir)
+    trainer = Trainer(cfg)
+    params, env_steps = team_params(trainer, args.run_dir, args.seed_index, False)
+    record = measure(trainer, params, jax.random.key(args.seed), args.episodes, args.max_tail)
+    record.update(task=cfg.task, n_step=cfg.update.n_step, env_steps=env_steps,
+                  seed_index=args.seed_index, episodes=args.episodes, max_tail=args.max_tail)
+    out = args.out or os.path.join(args.run_dir, f"value_error_seed{args.seed_index}.json")
+    with open(out, "w") as f:
+        json.dump(record, f, indent=1)
+    print(f"{cfg.task}, n_step {cfg.update.n_step}, seed {args.seed_index}, {env_steps} env "
+          f"steps: success {record['success']:.2f}, {record['exact_steps']} of "
+          f"{record['alive_steps']} steps with a known return (γ = {trainer.discount:.3f})")
+    print(markdown(record["rows"]))
+    print(out)
+
+
+if __name__ == "__main__":
+    main()

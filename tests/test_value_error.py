@@ -1,0 +1,58 @@
+"""experiments/value_error.py: the realised returns, their unknown tails and the critic's
+values at every executed step."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.value_error import calibration, critic_values, realised_returns, unknown_tail
+from seqwm_jax.agent import make_agent
+from seqwm_jax.config import preset
+from seqwm_jax.world_model import EnvSpec
+
+
+def test_returns_stop_at_each_episode_end():
+    g = realised_returns(jnp.array([1.0, 2.0, 3.0, 4.0]), jnp.array([0.0, 1.0, 0.0, 1.0]), 0.5)
+    np.testing.assert_allclose(g, [1 + 0.5 * 2, 2, 3 + 0.5 * 4, 4])
+
+
+def test_unknown_tail_is_the_discount_beyond_a_time_out_and_zero_after_a_termination():
+    alive = jnp.array([1.0, 1.0, 1.0, 0.0])
+    timed_out = unknown_tail(jnp.zeros(4), alive, 0.5)
+    np.testing.assert_allclose(timed_out, [0.5**3, 0.5**2, 0.5, 0.0])
+    terminated = unknown_tail(jnp.array([0.0, 0.0, 1.0, 0.0]), alive, 0.5)
+    np.testing.assert_array_equal(terminated, 0.0)
+
+
+def test_calibration_reports_bias_error_and_correlation():
+    q, g = np.array([1.0, 2.0, 3.0, 9.0]), np.array([0.0, 2.0, 4.0, 0.0])
+    row = calibration(q, g, np.array([True, True, True, False]))
+    assert row["steps"] == 3 and row["bias"] == 0.0 and row["mae"] == 2 / 3
+    assert row["mean_q"] == 2.0 and abs(row["corr"] - 1.0) < 1e-9
+
+
+def test_critic_values_are_those_of_each_step_alone():
+    # One horizon-1 window per executed step: a step's Q must not depend on which other steps
+    # share the batch (a reshaping mistake would mix steps, episodes or agents).
+    spec = EnvSpec(num_agents=2, obs_size=6, action_size=2, episode_length=50)
+    cfg = preset("smoke")
+    wm, agent = make_agent(cfg, spec, jax.random.key(0))
+    # A fresh critic's output layer is zero (Q = 0 everywhere): shift every parameter.
+    leaves, treedef = jax.tree.flatten(agent.params)
+    noise = [0.1 * jax.random.normal(k, x.shape)
+             for k, x in zip(jax.random.split(jax.random.key(2), len(leaves)), leaves, strict=True)]
+    params = jax.tree.unflatten(treedef, [x + n for x, n in zip(leaves, noise, strict=True)])
+    k_obs, k_act, k_rew, key = jax.random.split(jax.random.key(1), 4)
+    e, t = 2, 3
+    steps = {"obs": jax.random.normal(k_obs, (e, t + 1, 2, 6)),
+             "action": jax.random.uniform(k_act, (e, t, 2, 2), minval=-1, maxval=1),
+             "reward": jax.random.normal(k_rew, (e, t)), "terminated": jnp.zeros((e, t)),
+             "truncated": jnp.zeros((e, t))}
+    q = critic_values(wm, cfg.update, params, steps, key)
+    assert q.shape == (2, e, t)
+    one = {k: v[1:2, 1:2] for k, v in steps.items() if k != "obs"}  # episode 1, step 1
+    one["obs"] = steps["obs"][1:2, 1:3]
+    q_one = critic_values(wm, cfg.update, params, one, key)
+    np.testing.assert_allclose(q_one[:, 0, 0], q[:, 1, 1], rtol=1e-5, atol=1e-6)
+    others = np.asarray(q).reshape(2, e * t)[:, [0, 1, 2, 3, 5]]
+    assert np.abs(others - np.asarray(q_one)[:, 0]).min() > 1e-4  # the steps do differ
