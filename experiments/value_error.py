@@ -157,7 +157,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg = load_config(args.run_dir)
     trainer = Trainer(cfg)
     params, env_steps = team_params(trainer, args.run_dir, args.seed_index, False)
-    record = measure(trainer, params, jax.random.key(args.seed), args.episodes, args.max_tail)
+    precision = cfg.train.matmul_precision  # the run's, as its own evaluation used
+    with jax.default_matmul_precision(None if precision == "default" else precision):
+        record = measure(trainer, params, jax.random.key(args.seed), args.episodes,
+                         args.max_tail)
     record.update(task=cfg.task, n_step=cfg.update.n_step, env_steps=env_steps,
                   seed_index=args.seed_index, episodes=args.episodes, max_tail=args.max_tail)
     out = args.out or os.path.join(args.run_dir, f"value_error_seed{args.seed_index}.json")
