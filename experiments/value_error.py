@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.planner_sweep import markdown
 from experiments.rollout import team_params
 from experiments.wm_error import open_loop_predictions
 from seqwm_jax.config import UpdateConfig
@@ -135,13 +136,6 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
             "alive_steps": int(alive.sum()), "exact_steps": int(exact.sum()), "rows": rows}
 
 
-def markdown(rows: list[dict]) -> str:
-    cols = ["position", "episodes", "steps", "mean_q", "mean_g", "bias", "mae", "corr"]
-    fmt = lambda v: "–" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))  # noqa: E731
-    lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
-    return "\n".join(lines + ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows])
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir")
@@ -169,7 +163,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"{cfg.task}, n_step {cfg.update.n_step}, seed {args.seed_index}, {env_steps} env "
           f"steps: success {record['success']:.2f}, {record['exact_steps']} of "
           f"{record['alive_steps']} steps with a known return (γ = {trainer.discount:.3f})")
-    print(markdown(record["rows"]))
+    print(markdown(record["rows"], ["position", "episodes", "steps", "mean_q", "mean_g", "bias",
+                                    "mae", "corr"]))
     print(out)
 
 

@@ -12,7 +12,8 @@ import os
 import sys
 
 # Backend optimisation off: this test is two compilations of the trainer's iteration and
-# four runs of it, so compiling ~2x faster wins over running ~3x slower (148 s -> ~80 s).
+# four runs of it, so compiling ~2x faster wins over running ~3x slower (148 s -> 59 s in
+# the 2-worker suite on 2 cores).
 os.environ["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 "
                            "--xla_backend_optimization_level=0")
 os.environ["JAX_PLATFORMS"] = "cpu"
