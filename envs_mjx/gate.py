@@ -15,7 +15,8 @@ Observation per agent ``i`` (ego-centric by default; sizes for ``N`` agents):
 Reward (team, per step), each term scaled by ``reward_<term>``:
   progress    sum over agents not yet through of the decrease in distance to (pass_x, gate_y)
   forward     sum over agents of dx
-  collision   1 if any robot touches a wall or another robot (scale -2)
+  collision   1 if any robot touches a wall or another robot (scale -2); with
+              ``collision_per_robot`` the number of robots that touch one
   all_passed  1 while all agents are through (scale +1)
   crowding    sum over pairs closer than crowding_radius = sqrt(0.5) of 1/d^2 (scale -0.1)
 Success: all agents passed. Termination: wall contact if ``terminate_on_wall_collision``.
@@ -68,6 +69,10 @@ class GateConfig(EnvConfig):
     """Domain randomisation: uniform spawn yaw jitter (+-, rad) around facing +x."""
     terminate_on_wall_collision: bool = False
     """End the episode when a robot touches a wall (it is penalised either way)."""
+    collision_per_robot: bool = False
+    """Count the robots in contact in the collision term instead of the team's indicator
+    (SPEC's ``[collision]``). With many robots the indicator is on whenever any one robot is,
+    so a robot that leaves a wall changes nothing while another still touches one."""
     crowding_radius: float = math.sqrt(0.5)
     """Pairs closer than this are penalised with 1/d^2, m."""
     reward_progress: float = 1.0
@@ -201,7 +206,7 @@ class Gate(MultiAgentEnv):
         terms = {
             "progress": progress(p0, p1, goal, passed0),
             "forward": jnp.sum(p1[:, 0] - p0[:, 0]),
-            "collision": jnp.any(wall | robot).astype(jnp.float32),
+            "collision": collision(wall | robot, cfg.collision_per_robot),
             "all_passed": jnp.all(passed1).astype(jnp.float32),
             "crowding": crowding(d, cfg.crowding_radius),
         }
@@ -219,6 +224,13 @@ def progress(p0: jax.Array, p1: jax.Array, goal: jax.Array, passed: jax.Array) -
     d0 = jnp.linalg.norm(p0 - goal, axis=-1)
     d1 = jnp.linalg.norm(p1 - goal, axis=-1)
     return jnp.sum(jnp.where(passed, 0.0, d0 - d1))
+
+
+def collision(touching: jax.Array, per_robot: bool) -> jax.Array:
+    """The collision term from per-robot contact flags ``(N,)``: any robot (the team's
+    indicator) or, ``per_robot``, how many."""
+    touching = touching.astype(jnp.float32)
+    return jnp.sum(touching) if per_robot else jnp.max(touching)
 
 
 def crowding(d: jax.Array, radius: float) -> jax.Array:

@@ -12,8 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs_mjx.gate import collision
 from envs_mjx.robots import MAX_VEL, TRUNK_HALF_SIZE
 from envs_mjx.shepherd import ShepherdConfig, flee_velocity
+from experiments import scripted_gate
 
 pytestmark = pytest.mark.slow
 
@@ -120,35 +122,14 @@ def test_robot_cannot_pass_through_walls(gate):
     assert float(s.metrics["n_passed"]) == 0.0
 
 
+def test_collision_term_is_the_team_indicator_or_the_count_of_touching_robots():
+    touching = jnp.array([True, False, True, False, False])
+    assert float(collision(touching, per_robot=False)) == 1.0
+    assert float(collision(touching, per_robot=True)) == 2.0
+    assert float(collision(jnp.zeros(5, bool), per_robot=True)) == 0.0
+
+
 # --------------------------------------------------------------------------- gate passage
-def _gate_controller(pose, gate_y, cfg):
-    """Scripted: robots go one after another through the opening, then park aside.
-
-    Returns body-frame commands ``(N, 3)`` in [-1, 1] from poses ``(N, 3)``.
-    """
-    n = pose.shape[0]
-    cmd = np.zeros((n, 3))
-    for i in range(n):
-        x, y, yaw = pose[i]
-        ahead_clear = i == 0 or pose[i - 1, 0] > cfg.pass_x + 0.5
-        if not ahead_clear:
-            continue  # wait for the robot in front
-        if x < cfg.gate_x - 0.4 and abs(y - gate_y) > 0.1:
-            goal = np.array([cfg.gate_x - 0.6, gate_y])  # line up with the opening
-        elif x < cfg.pass_x + 0.5:
-            goal = np.array([cfg.pass_x + 1.0, gate_y])  # straight through
-        else:
-            side = 1.0 if i % 2 == 0 else -1.0
-            goal = np.array([cfg.pass_x + 1.0, gate_y + side * 0.9])  # clear the exit
-        v = 2.0 * (goal - np.array([x, y]))
-        v *= min(1.0, 0.8 / max(np.linalg.norm(v), 1e-6))
-        c, s = math.cos(yaw), math.sin(yaw)
-        body = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1]])
-        cmd[i, :2] = body / np.array(MAX_VEL[:2])
-        cmd[i, 2] = -2.0 * yaw / MAX_VEL[2]
-    return np.clip(cmd, -1.0, 1.0)
-
-
 def test_scripted_gate_passage_succeeds_and_ramming_fails(gate):
     env, reset, step = gate
     cfg = env.config
@@ -158,13 +139,15 @@ def test_scripted_gate_passage_succeeds_and_ramming_fails(gate):
     s0 = s0.replace(data=s0.data.replace(mocap_pos=mocap),
                     info={**s0.info, "gate_y": jnp.float32(gate_y)})
 
-    s, success_step = s0, None
+    # The queue of experiments/scripted_gate.py: one robot after the other, then park aside.
+    s, success_step, wall = s0, None, 0.0
     for t in range(env.episode_length):
-        pose = np.array(env.robots.pose(s.data))
-        s = step(s, jnp.asarray(_gate_controller(pose, gate_y, cfg), jnp.float32))
+        s = step(s, scripted_gate.scripted(env, s))
+        wall += float(s.metrics["wall_contacts"])
         if success_step is None and float(s.info["success"]) == 1.0:
             success_step = t + 1
     assert success_step is not None and success_step < env.episode_length
+    assert wall == 0.0
     assert float(s.metrics["n_passed"]) == cfg.n_agents
     assert float(s.metrics["all_passed"]) == pytest.approx(cfg.reward_all_passed)
 
