@@ -14,10 +14,10 @@ point 0.8 m behind the line-up point (beyond the crowding radius) once the first
 the rest hold their spawn positions. A robot 0.5 m past the pass line is clear and drives to
 its parking spot, 0.5 m before the end wall in its own lane.
 
-Two reference policies run beside it: ``forward`` (every robot drives straight ahead) and
-``still`` (every robot stands still).
+Three reference policies run beside it: ``random`` (uniform commands, as the trainer's
+seeding phase), ``forward`` (every robot drives straight ahead) and ``still``.
 
-    python -m experiments.scripted_gate --task gate5 [--policy scripted forward still]
+    python -m experiments.scripted_gate --task gate5 [--policy scripted random forward still]
         [--episodes 32] [--seed 0] [--out F.json]
 """
 
@@ -81,7 +81,7 @@ def gate_goals(pose: jax.Array, lanes: jax.Array, gate_y: jax.Array,
     return jnp.where(clear[:, None], park, goal)
 
 
-def scripted(env, state) -> jax.Array:
+def scripted(env, state, key: jax.Array | None = None) -> jax.Array:
     """The queue's commands ``(N, 3)`` in ``state``."""
     pose = env.robots.pose(state.data)
     goal = gate_goals(pose, state.info["targets"][:, 1], state.info["gate_y"], env.config)
@@ -90,23 +90,29 @@ def scripted(env, state) -> jax.Array:
 
 POLICIES = {
     "scripted": scripted,
-    # Two references for a learned team's return: every robot drives straight ahead (into
-    # the gate wall, unless its lane meets the opening), and every robot stands still.
-    "forward": lambda env, state: jnp.tile(jnp.array([1.0, 0.0, 0.0]), (env.num_agents, 1)),
-    "still": lambda env, state: jnp.zeros((env.num_agents, 3)),
+    # References for a learned team's return: uniform random commands (what the trainer's
+    # seeding phase plays), every robot driving straight ahead (into the gate wall unless
+    # its lane meets the opening), and every robot standing still.
+    "random": lambda env, state, key: jax.random.uniform(key, (env.num_agents, 3),
+                                                          minval=-1.0, maxval=1.0),
+    "forward": lambda env, state, key: jnp.tile(jnp.array([1.0, 0.0, 0.0]),
+                                                (env.num_agents, 1)),
+    "still": lambda env, state, key: jnp.zeros((env.num_agents, 3)),
 }
 
 
 def play(env, policy, key: jax.Array) -> dict[str, jax.Array]:
-    """One episode of ``policy(env, state) -> (N, 3)``; per-step reward, success, terms and
-    counters ``(T,)``."""
+    """One episode of ``policy(env, state, key) -> (N, 3)``; per-step reward, success, terms
+    and counters ``(T,)``."""
+    k_reset, k_act = jax.random.split(key)
 
-    def step(state, _):
-        state = env.step(state, policy(env, state))
+    def step(state, k):
+        state = env.step(state, policy(env, state, k))
         return state, {"reward": state.reward, "success": state.info["success"],
                        **state.metrics}
 
-    _, trace = jax.lax.scan(step, env.reset(key), None, length=env.episode_length)
+    _, trace = jax.lax.scan(step, env.reset(k_reset),
+                            jax.random.split(k_act, env.episode_length))
     return trace
 
 
