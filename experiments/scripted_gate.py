@@ -17,8 +17,8 @@ its parking spot, 0.5 m before the end wall in its own lane.
 Three reference policies run beside it: ``random`` (uniform commands, as the trainer's
 seeding phase), ``forward`` (every robot drives straight ahead) and ``still``.
 
-    python -m experiments.scripted_gate --task gate5 [--policy scripted random forward still]
-        [--episodes 32] [--seed 0] [--out F.json]
+    python -m experiments.scripted_gate --task gate5 [--n-agents N]
+        [--policy scripted random forward still] [--episodes 32] [--seed 0] [--out F.json]
 """
 
 from __future__ import annotations
@@ -135,14 +135,18 @@ def summarise(trace: dict[str, np.ndarray], terms: Sequence[str]) -> dict[str, f
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="gate5", choices=("gate", "gate5"))
+    parser.add_argument("--n-agents", type=int, default=None,
+                        help="robots (2-5) in place of the task's (GateConfig.n_agents)")
     parser.add_argument("--policy", nargs="+", default=list(POLICIES), choices=list(POLICIES))
     parser.add_argument("--episodes", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="write the summary here as JSON")
     args = parser.parse_args(argv)
-    env = registry.make(args.task, auto_reset=False)
+    overrides = {} if args.n_agents is None else {"n_agents": args.n_agents}
+    env = registry.make(args.task, auto_reset=False, **overrides)
     keys = jax.random.split(jax.random.key(args.seed), args.episodes)
-    result = {"task": args.task, "seed": args.seed, "episode_length": env.episode_length}
+    result = {"task": args.task, "n_agents": env.num_agents, "seed": args.seed,
+              "episode_length": env.episode_length}
     for name in args.policy:
         policy = POLICIES[name]
         trace = jax.device_get(jax.jit(jax.vmap(lambda k, p=policy: play(env, p, k)))(keys))
