@@ -7,7 +7,7 @@ lane, and the script reports, over randomised episodes, its success rate, the st
 all robots are through, the return and every reward term. Those are the yardstick the
 trained teams' numbers are read against.
 
-The queue (:func:`gate_commands`, stateless: it reads the poses only): robots go in order of
+The queue (:func:`gate_goals`, stateless: it reads the poses only): robots go in order of
 their spawn lane's distance to the opening. The first robot not yet clear of the gate lines
 up in front of the opening and drives straight through; the next one waits at a staging
 point 0.8 m behind the line-up point (beyond the crowding radius) once the first is in line;
