@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx import quad_common as qc
 from envs_mjx import registry
 from envs_mjx.gate import GateConfig
 from envs_mjx.robots import MAX_VEL
@@ -53,8 +54,7 @@ def body_command(pose: jax.Array, goal: jax.Array, speed: float = 0.8,
     v = gain * (goal - pose[:, :2])
     v = v * jnp.minimum(1.0, speed / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True),
                                                  1e-6))
-    c, s = jnp.cos(pose[:, 2:]), jnp.sin(pose[:, 2:])
-    body = jnp.concatenate([c * v[:, :1] + s * v[:, 1:], -s * v[:, :1] + c * v[:, 1:]], -1)
+    body = qc.rotate(v, -pose[:, 2])  # world to robot frame
     yaw_rate = -2.0 * pose[:, 2:]
     return jnp.clip(jnp.concatenate([body, yaw_rate], -1) / jnp.asarray(MAX_VEL), -1.0, 1.0)
 

@@ -140,9 +140,10 @@ def test_scripted_gate_passage_succeeds_and_ramming_fails(gate):
                     info={**s0.info, "gate_y": jnp.float32(gate_y)})
 
     # The queue of experiments/scripted_gate.py: one robot after the other, then park aside.
+    queue = jax.jit(lambda state: scripted_gate.scripted(env, state))
     s, success_step, wall = s0, None, 0.0
     for t in range(env.episode_length):
-        s = step(s, scripted_gate.scripted(env, s))
+        s = step(s, queue(s))
         wall += float(s.metrics["wall_contacts"])
         if success_step is None and float(s.info["success"]) == 1.0:
             success_step = t + 1
