@@ -15,8 +15,22 @@ import time
 from tqdm import tqdm
 
 
+def format_cell(value: float | int | str) -> str:
+    """A CSV cell: integers exactly, other numbers to 7 significant digits.
+
+    The logged metrics are float32 (about 7 significant digits); Python's shortest repr of
+    their float64 value writes 17, noise that doubles a gzipped training log's size.
+    """
+    if isinstance(value, str):
+        return value
+    if float(value).is_integer() and abs(value) < 2**53:
+        return str(int(value))
+    return f"{float(value):.7g}"
+
+
 class CsvLog:
-    """Appends rows to a CSV whose columns are fixed by the first row written (or the file)."""
+    """Appends rows to a CSV whose columns are fixed by the first row written (or the file);
+    numbers are written by :func:`format_cell`."""
 
     def __init__(self, path: str):
         self.path = path
@@ -33,7 +47,7 @@ class CsvLog:
             writer = csv.DictWriter(f, self.columns, extrasaction="ignore")
             if new:
                 writer.writeheader()
-            writer.writerow(row)
+            writer.writerow({k: format_cell(v) for k, v in row.items()})
 
 
 def read_csv(path: str) -> list[dict[str, float]]:

@@ -1,0 +1,114 @@
+"""Files a training run's logs as a setting of ``experiments/results`` (docs/RESULTS.md).
+
+A setting is ``<results>/<setting>/`` with the run's ``config.json`` and, per seed,
+``seed<k>/eval.csv`` and the training log gzipped as ``seed<k>/metrics.csv.gz``. Every cell
+is rewritten by :func:`seqwm_jax.logger.format_cell` (integers exactly, other numbers to 7
+significant digits, about what their float32 holds), and the gzip carries no time stamp, so
+filing the same run twice gives the same bytes. ``--reformat`` rewrites the committed
+settings in place that way (logs written before ``format_cell`` carried 17 digits, twice
+the gzipped size).
+
+    python -m experiments.collect RUN_DIR SETTING [--results experiments/results] [--force]
+    python -m experiments.collect --reformat [--results experiments/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import gzip
+import io
+import os
+import shutil
+from collections.abc import Sequence
+
+from seqwm_jax.logger import format_cell
+
+
+def reformatted(text: str) -> str:
+    """CSV ``text`` with every numeric cell through :func:`format_cell` (blank cells kept)."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\r\n")  # the logger's csv.DictWriter default
+    for i, row in enumerate(csv.reader(io.StringIO(text))):
+        writer.writerow(row if i == 0 else [cell if cell == "" else format_cell(float(cell))
+                                            for cell in row])
+    return out.getvalue()
+
+
+def read_text(path: str) -> str:
+    """A CSV file's text, gunzipped where ``path`` ends in ``.gz``."""
+    with (gzip.open(path, "rt", newline="") if path.endswith(".gz")
+          else open(path, newline="")) as f:
+        return f.read()
+
+
+def write_csv(text: str, path: str) -> None:
+    """Writes ``text`` reformatted to ``path``, gzipped (no time stamp) where it ends in .gz."""
+    data = reformatted(text).encode()
+    if path.endswith(".gz"):
+        with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as f:
+            f.write(data)
+    else:
+        with open(path, "wb") as f:
+            f.write(data)
+
+
+def collect(run_dir: str, setting_dir: str) -> list[str]:
+    """Files ``run_dir``'s config and every seed's logs under ``setting_dir``; returns the
+    seed directories written."""
+    seeds = sorted(glob.glob(os.path.join(run_dir, "seed*", "eval.csv")))
+    if not seeds:
+        raise FileNotFoundError(f"no seed*/eval.csv under {run_dir}")
+    os.makedirs(setting_dir, exist_ok=True)
+    shutil.copyfile(os.path.join(run_dir, "config.json"),
+                    os.path.join(setting_dir, "config.json"))
+    written = []
+    for eval_csv in seeds:
+        src = os.path.dirname(eval_csv)
+        dst = os.path.join(setting_dir, os.path.basename(src))
+        os.makedirs(dst, exist_ok=True)
+        write_csv(read_text(eval_csv), os.path.join(dst, "eval.csv"))
+        metrics = os.path.join(src, "metrics.csv")
+        if os.path.exists(metrics):
+            write_csv(read_text(metrics), os.path.join(dst, "metrics.csv.gz"))
+        written.append(dst)
+    return written
+
+
+def reformat(results: str) -> int:
+    """Rewrites every committed ``eval.csv`` and ``metrics.csv.gz`` under ``results`` in
+    place; returns how many files changed."""
+    changed = 0
+    for path in sorted(glob.glob(os.path.join(results, "*", "seed*", "*.csv*"))):
+        with open(path, "rb") as f:
+            before = f.read()
+        write_csv(read_text(path), path)
+        with open(path, "rb") as f:
+            changed += f.read() != before
+    return changed
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", nargs="?")
+    parser.add_argument("setting", nargs="?")
+    parser.add_argument("--results", default="experiments/results")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing setting")
+    parser.add_argument("--reformat", action="store_true",
+                        help="rewrite the committed settings' CSVs in place instead")
+    args = parser.parse_args(argv)
+    if args.reformat:
+        print(f"{reformat(args.results)} files rewritten under {args.results}")
+        return
+    if not (args.run_dir and args.setting):
+        parser.error("RUN_DIR and SETTING are required (or --reformat)")
+    setting_dir = os.path.join(args.results, args.setting)
+    if os.path.exists(setting_dir) and not args.force:
+        parser.error(f"{setting_dir} exists (--force overwrites it)")
+    for seed_dir in collect(args.run_dir, setting_dir):
+        print(seed_dir)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""experiments/collect.py and the logger's number format: what a committed setting holds."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from experiments import collect
+from experiments import results_table as rt
+from seqwm_jax.logger import CsvLog, format_cell, read_csv
+
+
+def test_format_cell_writes_integers_exactly_and_float32_to_7_digits():
+    assert format_cell(3_000_000) == "3000000"
+    assert format_cell(12_345_678.0) == "12345678"  # env steps past 1e7 are not 1.23e+07
+    assert format_cell(np.float32(95.0)) == "95"
+    value = np.float32(-0.123456789)
+    assert format_cell(value) == "-0.1234568"
+    assert float(format_cell(value)) == pytest.approx(value, rel=5e-7)  # half the 7th digit
+    assert format_cell(float("nan")) == "nan" and format_cell(float("-inf")) == "-inf"
+
+
+@pytest.fixture
+def run(tmp_path):
+    """A two-seed run as the trainer writes it (17-digit floats, as logs before format_cell)."""
+    run_dir = tmp_path / "run"
+    os.makedirs(run_dir)
+    (run_dir / "config.json").write_text('{"task": "gate"}')
+    for k in range(2):
+        os.makedirs(run_dir / f"seed{k}")
+        (run_dir / f"seed{k}" / "eval.csv").write_text(
+            "env_steps,time_s,eval/success\r\n"
+            f"100,12.345678901234567,{0.1 * (k + 1)!r}\r\n")
+        (run_dir / f"seed{k}" / "metrics.csv").write_text(
+            "env_steps,time_s,episodes,episode_success\r\n"
+            "50,1.0000000000000002,0,\r\n"
+            f"100,2.718281828459045,4,{math.pi / (k + 1)!r}\r\n")
+    return str(run_dir)
+
+
+def test_collect_files_every_seed_gzipped_with_the_values_kept(run, tmp_path):
+    setting = str(tmp_path / "results" / "gate_test")
+    written = collect.collect(run, setting)
+    assert [os.path.basename(d) for d in written] == ["seed0", "seed1"]
+    assert os.path.exists(os.path.join(setting, "config.json"))
+    groups = rt.load_groups(str(tmp_path / "results"), "metrics.csv")
+    rows = groups["gate_test"][1]
+    assert rows[0] == {"env_steps": 50.0, "time_s": 1.0, "episodes": 0.0}  # blank cell stays out
+    assert rows[1]["episode_success"] == pytest.approx(math.pi / 2, rel=5e-7)
+    original = read_csv(os.path.join(run, "seed1", "metrics.csv"))
+    assert [set(r) for r in rows] == [set(r) for r in original]
+
+
+def test_collect_is_byte_stable_and_reformat_leaves_collected_files_alone(run, tmp_path):
+    results = str(tmp_path / "results")
+    setting = os.path.join(results, "gate_test")
+    collect.collect(run, setting)
+    gz = os.path.join(setting, "seed0", "metrics.csv.gz")
+    with open(gz, "rb") as f:
+        first = f.read()
+    collect.collect(run, setting)
+    with open(gz, "rb") as f:
+        assert f.read() == first  # no time stamp in the gzip
+    assert collect.reformat(results) == 0
+
+
+def test_logger_rows_need_no_reformatting(tmp_path):
+    path = str(tmp_path / "metrics.csv")
+    log = CsvLog(path)
+    log.write({"env_steps": 80, "time_s": 101.76319479942322, "loss": np.float32(0.1)})
+    with open(path, newline="") as f:
+        text = f.read()
+    assert text == "env_steps,time_s,loss\r\n80,101.7632,0.1\r\n"
+    assert collect.reformatted(text) == text
+
+
+def test_main_refuses_to_overwrite_a_setting(run, tmp_path):
+    results = str(tmp_path / "results")
+    collect.main([run, "gate_test", "--results", results])
+    with pytest.raises(SystemExit):
+        collect.main([run, "gate_test", "--results", results])
+    collect.main([run, "gate_test", "--results", results, "--force"])
