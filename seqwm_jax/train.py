@@ -45,6 +45,8 @@ from seqwm_jax.world_model import EnvSpec, WorldModel
 
 SEED, PRETRAIN, TRAIN = 0, 1, 2
 EnvFactory = Callable[[bool], Any]  # auto_reset -> env on the envs_mjx interface
+SeedPolicy = Callable[[Any, jax.Array], jax.Array]
+"""The seeding phase's behaviour: (the E envs' batched states, key) -> actions (E, n, A)."""
 
 
 def _make_task_env(cfg: Config) -> EnvFactory:
@@ -140,8 +142,13 @@ def replay_updates(wm: WorldModel, ucfg: UpdateConfig, agent: AgentState,
 class Trainer:
     """Builds the jitted pieces for one config; holds only static objects."""
 
-    def __init__(self, cfg: Config, make_env: EnvFactory | None = None):
+    def __init__(self, cfg: Config, make_env: EnvFactory | None = None,
+                 seed_policy: SeedPolicy | None = None):
+        """``make_env(auto_reset)`` replaces ``envs_mjx.make(cfg.task)``; ``seed_policy``
+        replaces the uniform random commands of the seeding phase (e.g. demonstrations:
+        ``experiments/scripted_seeding.py``)."""
         self.cfg = cfg
+        self.seed_policy = seed_policy or self._uniform_actions
         make_env = make_env or _make_task_env(cfg)
         self.env = make_env(True)
         self.eval_env = make_env(False)
@@ -245,9 +252,15 @@ class Trainer:
         return TRAIN
 
     # ------------------------------------------------------------- collection
-    def _act(self, params: Any, planner: PlannerState, obs: jax.Array, key: jax.Array,
-             explore_randomly: jax.Array) -> tuple[jax.Array, PlannerState]:
-        """Planner actions for every env (E, n, A), or uniform random ones while seeding."""
+    def _uniform_actions(self, env: Any, key: jax.Array) -> jax.Array:
+        """The default seeding behaviour: uniform random commands ``(E, n, A)``."""
+        shape = (env.obs.shape[0], self.spec.num_agents, self.spec.action_size)
+        return jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
+
+    def _act(self, params: Any, planner: PlannerState, env: Any, key: jax.Array,
+             seeding: jax.Array) -> tuple[jax.Array, PlannerState]:
+        """Planner actions for every env (E, n, A), or the seed policy's while seeding."""
+        obs = env.obs
         keys = jax.random.split(key, obs.shape[0] + 1)
 
         def planned(_):
@@ -256,18 +269,17 @@ class Trainer:
                                      discount=self.discount, train=True))(planner, obs, keys[1:])
             return acts, new_state
 
-        def random(_):
-            shape = (obs.shape[0], self.spec.num_agents, self.spec.action_size)
-            return jax.random.uniform(keys[0], shape, minval=-1.0, maxval=1.0), planner
+        def seed(_):
+            return self.seed_policy(env, keys[0]), planner
 
-        return jax.lax.cond(explore_randomly, random, planned, None)
+        return jax.lax.cond(seeding, seed, planned, None)
 
     def _collect(self, ts: TrainState, key: jax.Array,
-                 explore_randomly: jax.Array) -> tuple[TrainState, replay.Transitions]:
+                 seeding: jax.Array) -> tuple[TrainState, replay.Transitions]:
         """``steps_per_iter`` vmapped env steps (``lax.scan``), returning the transitions."""
         def step(carry, k):
             env, planner, stats = carry
-            actions, planner = self._act(ts.agent.params, planner, env.obs, k, explore_randomly)
+            actions, planner = self._act(ts.agent.params, planner, env, k, seeding)
             nxt = jax.vmap(self.env.step)(env, actions)
             end = jnp.maximum(nxt.done, nxt.truncated)
             # A new episode starts from a fresh planner (no stale warm start or caches).
@@ -474,8 +486,11 @@ def use_compile_cache(path: str) -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """CLI: ``--preset NAME`` and ``--resume RUN_DIR`` first, then every Config field."""
+def parse_cli(argv: Sequence[str] | None = None,
+              description: str = "SeqWM training") -> tuple[Config, str | None]:
+    """The training CLI: ``--preset NAME`` and ``--resume RUN_DIR`` first, then every Config
+    field (tyro); returns the config and the run to resume (or None). Turns the compile cache
+    on where the config asks for it."""
     import argparse
 
     import tyro
@@ -487,13 +502,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     known, rest = pre.parse_known_args(argv)
     base = load_config(known.resume) if known.resume else preset(known.preset)
     cfg = tyro.cli(Config, default=base, args=rest,
-                   description=f"SeqWM training (preset {known.preset!r}; also: --preset "
+                   description=f"{description} (preset {known.preset!r}; also: --preset "
                                "{default,smoke}; --resume RUN_DIR continues a run, where only "
                                "schedule options such as --train.total-env-steps may change)")
     if cfg.train.compile_cache:
         use_compile_cache(os.environ.get("JAX_COMPILATION_CACHE_DIR")
                           or os.path.join(cfg.train.log_dir, ".jax_cache"))
-    result = train(cfg, resume=known.resume)
+    return cfg, known.resume
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """CLI (:func:`parse_cli`): trains, then prints the final evaluation as JSON."""
+    cfg, resume = parse_cli(argv)
+    result = train(cfg, resume=resume)
     result.pop("state")
     print(json.dumps(result, indent=2))
 

@@ -211,3 +211,26 @@ def test_seeding_lasts_at_least_one_window_per_env(cfg):
                          lambda a: Rendezvous(auto_reset=a))
     assert no_seeding.window == 22  # horizon 3 + n_step 20 - 1, 10 steps per iteration
     assert [no_seeding.phase(0, i) for i in range(4)] == [SEED, SEED, SEED, PRETRAIN]
+
+
+def test_a_seed_policy_plays_the_seeding_phase(cfg, trainer):
+    # Constructing a trainer compiles nothing; with jit off, `lax.cond` runs only the
+    # seeding branch, so this checks the hook without compiling the planner again.
+    n, a = trainer.spec.num_agents, trainer.spec.action_size
+    calls = []
+
+    def hold_still(states, key):
+        calls.append(states.obs.shape)
+        return jnp.zeros((states.obs.shape[0], n, a))
+
+    scripted = Trainer(cfg, lambda auto_reset: Rendezvous(auto_reset=auto_reset),
+                       seed_policy=hold_still)
+    ts = jax.tree.map(lambda x: x[0], trainer.init(jax.random.key(2)))  # one seed
+    with jax.disable_jit():
+        _, chunk = scripted._collect(ts, jax.random.key(0), jnp.bool_(True))
+        _, uniform = trainer._collect(ts, jax.random.key(0), jnp.bool_(True))
+    steps, envs = cfg.train.steps_per_iter, cfg.train.num_envs
+    assert calls == [(envs, n, trainer.spec.obs_size)] * steps
+    np.testing.assert_array_equal(chunk.action, 0.0)
+    np.testing.assert_allclose(chunk.next_obs, chunk.obs, atol=1e-6)  # nobody moved
+    assert uniform.action.shape == (steps, envs, n, a) and np.abs(uniform.action).max() > 0.5
