@@ -159,6 +159,24 @@ def test_scripted_gate_passage_succeeds_and_ramming_fails(gate):
 
 
 # --------------------------------------------------------------------------- pushbox
+def test_mixed_seed_policy_plays_the_queue_in_its_share_of_the_envs(gate):
+    # experiments/scripted_seeding.py: the first round(f * E) envs get the queue's commands.
+    from experiments.scripted_seeding import mixed_seed_policy
+
+    env, reset, _ = gate
+    states = jax.tree.map(lambda *xs: jnp.stack(xs), *[reset(jax.random.PRNGKey(k))
+                                                       for k in range(4)])
+    policy = jax.jit(mixed_seed_policy(env, 0.5))
+    actions = np.asarray(policy(states, jax.random.PRNGKey(1)))
+    queue = np.asarray(scripted_gate.scripted(env, jax.tree.map(lambda x: x[0], states)))
+    assert actions.shape == (4, env.num_agents, 3)
+    np.testing.assert_allclose(actions[:2], np.stack([queue, queue]), atol=1e-6)
+    assert np.abs(actions[2:] - queue).max() > 0.1 and np.abs(actions).max() <= 1.0
+    uniform = jax.random.uniform(jax.random.PRNGKey(1), actions.shape, minval=-1.0, maxval=1.0)
+    none_scripted = mixed_seed_policy(env, 0.0)(states, jax.random.PRNGKey(1))
+    np.testing.assert_allclose(np.asarray(none_scripted), np.asarray(uniform))
+
+
 def test_two_robots_push_box_straight_to_target(pushbox):
     env, reset, step = pushbox
     s0 = reset(jax.random.PRNGKey(0))
