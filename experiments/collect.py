@@ -1,6 +1,7 @@
 """Files a training run's logs as a setting of ``experiments/results`` (docs/RESULTS.md).
 
-A setting is ``<results>/<setting>/`` with the run's ``config.json`` and, per seed,
+A setting is ``<results>/<setting>/`` with the run's ``config.json`` (and any other JSON
+record beside it, e.g. ``scripted_seeding.json``) and, per seed,
 ``seed<k>/eval.csv`` and the training log gzipped as ``seed<k>/metrics.csv.gz``. Every cell
 is rewritten by :func:`seqwm_jax.logger.format_cell` (integers exactly, other numbers to 7
 significant digits, about what their float32 holds), and the gzip carries no time stamp, so
@@ -55,18 +56,21 @@ def write_csv(text: str, path: str) -> None:
 
 
 def collect(run_dir: str, setting_dir: str) -> list[str]:
-    """Files ``run_dir``'s config and every seed's logs under ``setting_dir``; returns the
-    seed directories written."""
-    seeds = sorted(glob.glob(os.path.join(run_dir, "seed*", "eval.csv")))
+    """Files ``run_dir``'s JSON records (its config) and every seed's logs under
+    ``setting_dir``; returns the seed directories written."""
+    # A one-seed run logs into the run dir itself (seqwm_jax.train.seed_dirs): its seed0.
+    seeds = sorted(glob.glob(os.path.join(run_dir, "seed*", "eval.csv"))) or sorted(
+        glob.glob(os.path.join(run_dir, "eval.csv")))
     if not seeds:
-        raise FileNotFoundError(f"no seed*/eval.csv under {run_dir}")
+        raise FileNotFoundError(f"no eval.csv nor seed*/eval.csv under {run_dir}")
     os.makedirs(setting_dir, exist_ok=True)
-    shutil.copyfile(os.path.join(run_dir, "config.json"),
-                    os.path.join(setting_dir, "config.json"))
+    for meta in glob.glob(os.path.join(run_dir, "*.json")):  # config.json and the like
+        shutil.copyfile(meta, os.path.join(setting_dir, os.path.basename(meta)))
     written = []
     for eval_csv in seeds:
         src = os.path.dirname(eval_csv)
-        dst = os.path.join(setting_dir, os.path.basename(src))
+        dst = os.path.join(setting_dir, "seed0" if src == run_dir.rstrip("/") else
+                           os.path.basename(src))
         os.makedirs(dst, exist_ok=True)
         write_csv(read_text(eval_csv), os.path.join(dst, "eval.csv"))
         metrics = os.path.join(src, "metrics.csv")

@@ -27,6 +27,7 @@ def run(tmp_path):
     run_dir = tmp_path / "run"
     os.makedirs(run_dir)
     (run_dir / "config.json").write_text('{"task": "gate"}')
+    (run_dir / "scripted_seeding.json").write_text('{"scripted_fraction": 0.5}')
     for k in range(2):
         os.makedirs(run_dir / f"seed{k}")
         (run_dir / f"seed{k}" / "eval.csv").write_text(
@@ -43,7 +44,8 @@ def test_collect_files_every_seed_gzipped_with_the_values_kept(run, tmp_path):
     setting = str(tmp_path / "results" / "gate_test")
     written = collect.collect(run, setting)
     assert [os.path.basename(d) for d in written] == ["seed0", "seed1"]
-    assert os.path.exists(os.path.join(setting, "config.json"))
+    assert sorted(f for f in os.listdir(setting) if f.endswith(".json")) == [
+        "config.json", "scripted_seeding.json"]
     groups = rt.load_groups(str(tmp_path / "results"), "metrics.csv")
     rows = groups["gate_test"][1]
     assert rows[0] == {"env_steps": 50.0, "time_s": 1.0, "episodes": 0.0}  # blank cell stays out
@@ -73,6 +75,16 @@ def test_logger_rows_need_no_reformatting(tmp_path):
         text = f.read()
     assert text == "env_steps,time_s,loss\r\n80,101.7632,0.1\r\n"
     assert collect.reformatted(text) == text
+
+
+def test_a_one_seed_run_is_filed_as_seed0(tmp_path):
+    run_dir = tmp_path / "run"  # one seed: the trainer logs into the run dir itself
+    os.makedirs(run_dir)
+    (run_dir / "config.json").write_text("{}")
+    (run_dir / "eval.csv").write_text("env_steps,eval/success\r\n100,0.5\r\n")
+    written = collect.collect(str(run_dir), str(tmp_path / "results" / "one"))
+    assert [os.path.basename(d) for d in written] == ["seed0"]
+    assert os.listdir(written[0]) == ["eval.csv"]  # no metrics.csv in this run
 
 
 def test_main_refuses_to_overwrite_a_setting(run, tmp_path):
