@@ -177,6 +177,26 @@ def test_mixed_seed_policy_plays_the_queue_in_its_share_of_the_envs(gate):
     np.testing.assert_allclose(np.asarray(none_scripted), np.asarray(uniform))
 
 
+def test_gate_episodes_reports_who_passes_and_who_touches_a_wall(gate):
+    from experiments.gate_episodes import summarise
+
+    env, reset, _ = gate
+    s0 = reset(jax.random.PRNGKey(0))
+    # Three recorded steps: robot 0 crosses the pass line at step 2; robot 1 stands in the
+    # gate wall (|y| > half the opening) at steps 2 and 3.
+    poses = [[[1.0, -0.75, 0.0], [1.0, 0.75, 0.0]], [[3.0, -0.75, 0.0], [2.0, 0.75, 0.0]],
+             [[4.0, 0.0, 0.0], [3.5, 1.0, 0.0]], [[4.5, 0.0, 0.0], [3.5, 1.0, 0.0]]]
+    qpos = np.stack([env.robots.set_pose(s0.data.qpos, jnp.asarray(p)) for p in poses])
+    mocap = np.repeat(np.asarray(s0.data.mocap_pos)[None, None], len(poses), 1)
+    arrays = {"qpos": qpos[None], "mocap_pos": mocap, "alive": np.ones((1, 3)),
+              "success": np.zeros((1, 3)), "reward": np.ones((1, 3))}
+    report = summarise(env, arrays)
+    assert report["first_through_step"] == [[2, -1]]
+    assert report["wall_steps"] == [[0, 2]]
+    assert report["final_xy"] == [[[4.5, 0.0], [3.5, 1.0]]]
+    assert report["return"] == 3.0 and report["success"] == 0.0
+
+
 def test_two_robots_push_box_straight_to_target(pushbox):
     env, reset, step = pushbox
     s0 = reset(jax.random.PRNGKey(0))
