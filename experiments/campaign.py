@@ -55,6 +55,9 @@ class Job:
     message_mode: str = "seq"
     options: tuple[str, ...] = ()
     """Further trainer options of a new run (e.g. an arm of a comparison)."""
+    script: tuple[str, ...] = ("seqwm_jax.train",)
+    """The module that trains, with its own options before the trainer's (``--`` ends them);
+    it takes the training CLI, ``--resume`` included (``seqwm_jax.train.parse_cli``)."""
 
 
 JOBS = {
@@ -70,6 +73,12 @@ JOBS = {
     "pushbox_n3": Job("pushbox", 3_000_000, options=("--update.n-step", "3")),
     # n = 20 with TD(0.8) targets: on the smoke preset as good as n = 3 on PushBox (tenth session).
     "pushbox_l08": Job("pushbox", 3_000_000, options=("--update.td-lambda", "0.8")),
+    # Gate-5 with half of its 128 envs seeding one episode (300 steps) each with the scripted
+    # queue: on the smoke preset 4 such successes made 3 robots learn, not 4 or 5 (13th session).
+    "gate5_scriptseed": Job("gate5", 1_000_000, num_seeds=1,
+                            options=("--train.seed-steps", "38400"),
+                            script=("experiments.scripted_seeding", "--scripted-fraction",
+                                    "0.5", "--")),
 }
 
 COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "40960",
@@ -100,7 +109,7 @@ def job_command(name: str, job: Job, root: str, time_limit_s: float, preset: str
     """The training command of job ``name`` for this call, and the env steps it starts from."""
     log_dir = os.path.join(root, name)
     run_dir, step = resumable_run(log_dir, job.task)
-    cmd = [python, "-m", "seqwm_jax.train"]
+    cmd = [python, "-m", *job.script]
     if run_dir is not None:
         cmd += ["--resume", run_dir]
     else:

@@ -47,6 +47,18 @@ def test_a_jobs_options_reach_a_new_run_only(tmp_path):
     assert "--update.n-step" not in cmd  # a resumed run keeps its config.json
 
 
+def test_a_job_can_train_through_another_script(tmp_path):
+    root = str(tmp_path)
+    cmd, _ = job_command("gate5_scriptseed", JOBS["gate5_scriptseed"], root, 300)
+    script = cmd.index("experiments.scripted_seeding")
+    assert cmd[script + 1:script + 4] == ["--scripted-fraction", "0.5", "--"]
+    assert cmd.index("--") < cmd.index("--task") and cmd[cmd.index("--task") + 1] == "gate5"
+    assert cmd[cmd.index("--train.seed-steps") + 1] == "38400"
+    _run(root, "gate5_scriptseed", "20261215-100000", 20_480)
+    cmd, _ = job_command("gate5_scriptseed", JOBS["gate5_scriptseed"], root, 300)
+    assert cmd.index("--") < cmd.index("--resume")  # the resumed run is seeded the same way
+
+
 def test_pack_returns_the_curves_but_neither_checkpoints_nor_the_compile_cache(tmp_path):
     root = os.path.join(str(tmp_path), "gpu")
     run_dir = _run(root, "shepherd", "20261215-100000", 10_240)
