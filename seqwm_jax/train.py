@@ -31,7 +31,7 @@ from flax import struct
 
 import envs_mjx
 from seqwm_jax import checkpoint, replay, sharding
-from seqwm_jax.agent import AgentState, make_agent, update
+from seqwm_jax.agent import AgentState, init_agent_state, jit_once, update
 from seqwm_jax.config import (
     Config,
     UpdateConfig,
@@ -179,7 +179,7 @@ class Trainer:
         self.evaluate = jax.jit(self._evaluate_seeds)
         # One program, written straight into its shards: run eagerly, the init dispatched
         # hundreds of small ops, each compiled alone (16 s of the toy trainer's 2-core start).
-        self._init_jit = jax.jit(self._init_seeds, out_shardings=self.state_sharding)
+        self._init_jit = jit_once(self._init_seeds, out_shardings=self.state_sharding)
         self.traces = 0  # incremented at trace time: the retrace test reads it
 
     def _precision(self):
@@ -229,7 +229,7 @@ class Trainer:
         """One run's fresh state (no seed axis)."""
         tc, spec = self.cfg.train, self.spec
         k_agent, k_env, k_run = jax.random.split(key, 3)
-        _, agent = make_agent(self.cfg, spec, k_agent)
+        agent = init_agent_state(self.wm, self.cfg.update, k_agent)
         one = init_planner_state(self.wm, self.cfg.planner)
         planner = jax.tree.map(lambda x: jnp.broadcast_to(x, (tc.num_envs, *x.shape)), one)
         # Envs keep raw uint32 keys in their state, so checkpoints hold plain arrays.

@@ -31,9 +31,18 @@ def test_calibration_reports_bias_error_and_correlation():
     assert row["mean_q"] == 2.0 and abs(row["corr"] - 1.0) < 1e-9
 
 
+def _random_steps(key, e, t):
+    k_obs, k_act, k_rew = jax.random.split(key, 3)
+    return {"obs": jax.random.normal(k_obs, (e, t + 1, 2, 6)),
+            "action": jax.random.uniform(k_act, (e, t, 2, 2), minval=-1, maxval=1),
+            "reward": jax.random.normal(k_rew, (e, t)), "terminated": jnp.zeros((e, t)),
+            "truncated": jnp.zeros((e, t))}
+
+
 def test_critic_values_are_those_of_each_step_alone():
     # One horizon-1 window per executed step: a step's Q must not depend on which other steps
-    # share the batch (a reshaping mistake would mix steps, episodes or agents).
+    # share the batch (a reshaping mistake would mix steps, episodes or agents). Two batches of
+    # one shape (one compilation) share only step 1 of episode 1.
     spec = EnvSpec(num_agents=2, obs_size=6, action_size=2, episode_length=50)
     cfg = preset("smoke")
     wm, agent = make_agent(cfg, spec, jax.random.key(0))
@@ -42,17 +51,14 @@ def test_critic_values_are_those_of_each_step_alone():
     noise = [0.1 * jax.random.normal(k, x.shape)
              for k, x in zip(jax.random.split(jax.random.key(2), len(leaves)), leaves, strict=True)]
     params = jax.tree.unflatten(treedef, [x + n for x, n in zip(leaves, noise, strict=True)])
-    k_obs, k_act, k_rew, key = jax.random.split(jax.random.key(1), 4)
-    e, t = 2, 3
-    steps = {"obs": jax.random.normal(k_obs, (e, t + 1, 2, 6)),
-             "action": jax.random.uniform(k_act, (e, t, 2, 2), minval=-1, maxval=1),
-             "reward": jax.random.normal(k_rew, (e, t)), "terminated": jnp.zeros((e, t)),
-             "truncated": jnp.zeros((e, t))}
-    q = critic_values(wm, cfg.update, params, steps, key)
+    e, t, key = 2, 3, jax.random.key(1)
+    steps, others = _random_steps(jax.random.key(3), e, t), _random_steps(jax.random.key(4), e, t)
+    shared = {k: v.at[1, 1].set(steps[k][1, 1]) for k, v in others.items() if k != "obs"}
+    shared["obs"] = others["obs"].at[1, 1:3].set(steps["obs"][1, 1:3])
+    q = np.asarray(critic_values(wm, cfg.update, params, steps, key))
+    q_shared = np.asarray(critic_values(wm, cfg.update, params, shared, key))
     assert q.shape == (2, e, t)
-    one = {k: v[1:2, 1:2] for k, v in steps.items() if k != "obs"}  # episode 1, step 1
-    one["obs"] = steps["obs"][1:2, 1:3]
-    q_one = critic_values(wm, cfg.update, params, one, key)
-    np.testing.assert_allclose(q_one[:, 0, 0], q[:, 1, 1], rtol=1e-5, atol=1e-6)
-    others = np.asarray(q).reshape(2, e * t)[:, [0, 1, 2, 3, 5]]
-    assert np.abs(others - np.asarray(q_one)[:, 0]).min() > 1e-4  # the steps do differ
+    np.testing.assert_allclose(q_shared[:, 1, 1], q[:, 1, 1], rtol=1e-5, atol=1e-6)
+    changed = [0, 1, 2, 3, 5]  # every other (episode, step), flattened
+    assert np.abs(q_shared.reshape(2, -1)[:, changed] - q.reshape(2, -1)[:, changed]).min() > 1e-4
+    assert np.abs(q.reshape(2, -1)[:, changed] - q[:, 1, 1:2]).min() > 1e-4  # steps do differ
