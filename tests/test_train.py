@@ -97,8 +97,10 @@ def test_iteration_traces_once_across_phases(full_run, trainer):
 
 
 def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
-    short = cfg.with_(**{"train.total_env_steps": 1_200, "train.eval_every": 1_200,
-                         "train.checkpoint_every": 1_200})
+    # 16 iterations: 10 seeding (800 steps), 5 pretraining, 1 training; killed in pretraining.
+    total = 880
+    short = cfg.with_(**{"train.total_env_steps": total, "train.eval_every": total,
+                         "train.checkpoint_every": total})
     stopped = train(short, trainer=trainer, progress=False, stop_after_iterations=12)
     run_dir = stopped["run_dir"]
     restored, meta = checkpoint.restore(run_dir, stopped["state"])
@@ -111,7 +113,8 @@ def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
     assert times == sorted(times) and times[12] > clock_at_stop, "the clock restarted on resume"
     uninterrupted = train(short, trainer=trainer, progress=False)
     a, b = resumed["state"], uninterrupted["state"]
-    assert int(a.env_steps[0]) == int(b.env_steps[0]) == 1_200
+    assert int(a.env_steps[0]) == int(b.env_steps[0]) == total
+    assert int(a.iteration[0]) == trainer.seed_iters + trainer.pretrain_iters + 1
     for part in ("agent", "buffer"):
         diff = jax.tree.map(lambda x, y: float(jnp.max(jnp.abs(x - y))), getattr(a, part),
                             getattr(b, part))
