@@ -74,6 +74,15 @@ def state0():
     return state
 
 
+def test_make_agent_also_traces_inside_another_program(state0):
+    # Its init is compiled as a top-level program of its own (agent.jit_once); traced by a
+    # caller (eval_shape, jit) it must give the same state as the compiled call.
+    cfg = Config(model=model_cfg("seq"), update=UCFG)
+    traced = jax.eval_shape(lambda k: A.make_agent(cfg, SPEC, k)[1], jax.random.key(0))
+    shape = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)  # noqa: E731
+    assert shape(traced) == shape(state0)
+
+
 @pytest.fixture(scope="module")
 def batch():
     return simulate(np.random.default_rng(0), UCFG.batch_size)
