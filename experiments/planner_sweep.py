@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import statistics
@@ -72,27 +73,49 @@ def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
         params, jax.random.split(key, episodes)))
 
 
+def same_plans(pcfg: PlannerConfig, order: Sequence[int] | None,
+               n: int) -> tuple[PlannerConfig, tuple[int, ...] | None]:
+    """The canonical form of a variant: two variants of one form plan identically. Agents
+    keep their keys by id, so the order by index is the default order, and the cache is read
+    only for a dropped message, so without drops ``use_cache`` changes nothing."""
+    if pcfg.exec_drop_prob == 0.0:
+        pcfg = dataclasses.replace(pcfg, use_cache=True)
+    if order is not None and list(order) == list(range(n)):
+        order = None
+    return pcfg, None if order is None else tuple(order)
+
+
 def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
-                     episodes: int, reps: int, order: Sequence[int] | None = None) -> dict:
+                     episodes: int, reps: int, order: Sequence[int] | None = None,
+                     memo: dict | None = None) -> dict:
     """Success/return/iterations of one variant (``over``: PlannerConfig fields), and the
-    median wall time per control step."""
+    median wall time per control step.
+
+    ``memo`` (a dict kept across calls) holds each canonical variant's compiled evaluation
+    and results (:func:`same_plans`): the default sweep names the baseline four times (no
+    early stop, no drops with and without the cache, the fixed order), and it compiles once.
+    """
     pcfg = dataclasses.replace(trainer.cfg.planner, **over)
-    fn = make_evaluation(trainer, pcfg, episodes, order)
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(params, key))  # compiles
-    first = time.perf_counter() - start
-    times = []
-    for _ in range(reps):
+    memo = {} if memo is None else memo
+    form = same_plans(pcfg, order, trainer.spec.num_agents)
+    if form not in memo:
+        fn = make_evaluation(trainer, form[0], episodes, form[1])
         start = time.perf_counter()
-        jax.block_until_ready(fn(params, key))
-        times.append(time.perf_counter() - start)
+        out = jax.block_until_ready(fn(params, key))  # compiles
+        memo[form] = {"fn": fn, "out": out, "first": time.perf_counter() - start, "times": []}
+    entry = memo[form]
+    while len(entry["times"]) < reps:
+        start = time.perf_counter()
+        jax.block_until_ready(entry["fn"](params, key))
+        entry["times"].append(time.perf_counter() - start)
+    out, times = entry["out"], entry["times"][:reps]
     steps = trainer.spec.episode_length
     return {**over, "success": float(out["success"].mean()),
             "return": float(out["return"].mean()), "length": float(out["length"].mean()),
             "iterations_per_agent_step": float(out["iterations"].sum() /
                                                out["agent_steps"].sum()),
             "ms_per_control_step": 1e3 * statistics.median(times) / steps if times else None,
-            "first_call_s": first}
+            "first_call_s": entry["first"]}
 
 
 def parse_variant(text: str, base: PlannerConfig) -> dict[str, Any]:
@@ -152,23 +175,20 @@ def main(argv: Sequence[str] | None = None) -> None:
             json.dump(record, f, indent=1)
         print(section, row, flush=True)
 
+    memo: dict = {}
+    run = functools.partial(evaluate_variant, trainer, params, key=key,
+                            episodes=args.episodes, memo=memo)
     for k in args.kl:
-        save("kl", evaluate_variant(trainer, params,
-                                    {"kl_threshold": None if k == "none" else float(k)},
-                                    key, args.episodes, args.reps))
+        save("kl", run({"kl_threshold": None if k == "none" else float(k)}, reps=args.reps))
     for p in args.drop:
         for cache in (True, False):
-            save("drop", evaluate_variant(trainer, params,
-                                          {"exec_drop_prob": p, "use_cache": cache},
-                                          key, args.episodes, 0))
+            save("drop", run({"exec_drop_prob": p, "use_cache": cache}, reps=0))
     n = trainer.spec.num_agents
     for name in args.order:
         order = list(range(n)) if name == "fixed" else list(range(n))[::-1]
-        save("order", {"order": name, **evaluate_variant(trainer, params, {}, key,
-                                                         args.episodes, 0, order)})
+        save("order", {"order": name, **run({}, reps=0, order=order)})
     for text in args.variants:
-        save("variants", {"variant": text, **evaluate_variant(
-            trainer, params, parse_variant(text, cfg.planner), key, args.episodes, 0)})
+        save("variants", {"variant": text, **run(parse_variant(text, cfg.planner), reps=0)})
     print(f"\n{cfg.task}, run {args.seed_index}, {env_steps} env steps, {args.episodes} "
           f"episodes, {record['device']}\n")
     print(markdown(record["kl"], ["kl_threshold", "iterations_per_agent_step",

@@ -178,6 +178,23 @@ def test_evaluation_and_planner_sweep_play_the_same_episodes(cfg, trainer):
                                   trainer.spec.episode_length * trainer.spec.num_agents)
 
 
+def test_planner_sweep_evaluates_each_way_of_planning_once():
+    # The default sweep names its baseline four times; they are one canonical variant, while
+    # a reversed order or the cache under drops are variants of their own.
+    from experiments.planner_sweep import same_plans
+    from seqwm_jax.config import PlannerConfig
+
+    base = PlannerConfig()
+    no_cache = PlannerConfig(use_cache=False)
+    forms = {same_plans(base, None, 3), same_plans(no_cache, None, 3),
+             same_plans(base, [0, 1, 2], 3)}
+    assert forms == {(base, None)}
+    assert same_plans(base, [2, 1, 0], 3) == (base, (2, 1, 0))
+    dropping = PlannerConfig(exec_drop_prob=0.3)
+    assert (same_plans(dropping, None, 3) !=
+            same_plans(PlannerConfig(exec_drop_prob=0.3, use_cache=False), None, 3))
+
+
 def test_an_episode_ends_at_its_first_truncated_step_and_overrides_are_executed(trainer):
     # Scanning past the env's 25 steps: the steps after the truncation are not the episode's.
     # A branch that overrides the plan with zero velocities keeps the toy agents in place.
