@@ -15,7 +15,9 @@ episode's end. The planner, not the actor, acts after t, so this is the error of
 the planner adds at its horizon's end. Beyond a time-out the return is unknown: a step counts
 only when the unknown tail weighs ``γ^(T_end + 1 − t) <= --max-tail`` or its episode
 terminated. Reported per position in the order and per episode outcome: mean Q, mean G, bias
-Q − G, mean |Q − G| and the Q–G correlation.
+Q − G, mean |Q − G| and the Q–G correlation; beside them the reward model's error on the
+same steps, ``R̂_i(E_i(o_t), a_t, e_t^i) − r_t`` (bias and mean absolute error, with the mean
+|r_t| for scale), which tells a failing critic from a failing model.
 
     python -m experiments.value_error RUN_DIR [--seed-index K] [--episodes 32]
         [--max-tail 0.05] [--out RUN_DIR/value_error_seedK.json]
@@ -86,10 +88,11 @@ def play(trainer: Trainer, params: Any, key: jax.Array, episodes: int) -> dict[s
     return jax.jit(jax.vmap(episode, in_axes=(None, 0)))(params, jax.random.split(key, episodes))
 
 
-def critic_values(wm: WorldModel, ucfg: UpdateConfig, params: Any,
-                  steps: dict[str, jax.Array], key: jax.Array) -> jax.Array:
-    """Every agent's Q at every executed step, (n, E, T) by position in the index order: one
-    horizon-1 window per step, its messages built as the update builds them."""
+def step_predictions(wm: WorldModel, ucfg: UpdateConfig, params: Any,
+                     steps: dict[str, jax.Array], key: jax.Array) -> dict[str, jax.Array]:
+    """Every agent's Q and reward prediction R̂ at every executed step, each (n, E, T) by
+    position in the index order: one horizon-1 window per step, its messages built as the
+    update builds them."""
     e, t = steps["reward"].shape
     flat = lambda x: x.reshape(e * t, *x.shape[2:])  # noqa: E731
     batch = Batch(obs=jnp.stack([flat(steps["obs"][:, :-1]), flat(steps["obs"][:, 1:])]),
@@ -98,9 +101,9 @@ def critic_values(wm: WorldModel, ucfg: UpdateConfig, params: Any,
                   truncated=flat(steps["truncated"])[None])
     ucfg = dataclasses.replace(ucfg, batch_size=e * t)
     order = jnp.arange(wm.spec.num_agents)
-    q = jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
-                                                              key)["q"]
-    return q.reshape(-1, e, t)
+    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
+                                                                 key)
+    return {"q": pred["q"].reshape(-1, e, t), "reward": pred["reward"][:, 0].reshape(-1, e, t)}
 
 
 def calibration(q: np.ndarray, g: np.ndarray, keep: np.ndarray) -> dict[str, float]:
@@ -109,6 +112,14 @@ def calibration(q: np.ndarray, g: np.ndarray, keep: np.ndarray) -> dict[str, flo
     corr = float(np.corrcoef(q, g)[0, 1]) if q.size > 1 and q.std() > 0 and g.std() > 0 else None
     return {"steps": int(q.size), "mean_q": float(q.mean()), "mean_g": float(g.mean()),
             "bias": float((q - g).mean()), "mae": float(np.abs(q - g).mean()), "corr": corr}
+
+
+def reward_error(r_hat: np.ndarray, r: np.ndarray, keep: np.ndarray) -> dict[str, float]:
+    """The reward model against the rewards over the ``keep`` steps: its bias and mean
+    absolute error, beside the mean absolute reward that sets their scale."""
+    r_hat, r = r_hat[keep], r[keep]
+    return {"reward_bias": float((r_hat - r).mean()), "reward_mae": float(np.abs(r_hat - r).mean()),
+            "mean_abs_r": float(np.abs(r).mean())}
 
 
 def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
@@ -121,7 +132,9 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
                                                          trainer.discount)
     tail = jax.vmap(unknown_tail, in_axes=(0, 0, None))(steps["terminated"], steps["alive"],
                                                         trainer.discount)
-    q = np.asarray(critic_values(trainer.wm, trainer.cfg.update, params, steps, k_q))
+    pred = step_predictions(trainer.wm, trainer.cfg.update, params, steps, k_q)
+    q, r_hat = np.asarray(pred["q"]), np.asarray(pred["reward"])
+    r = np.asarray(steps["reward"])
     g, alive = np.asarray(g), np.asarray(steps["alive"]) > 0
     exact = alive & (np.asarray(tail) <= max_tail)
     succeeded = (np.asarray(steps["success"]) * alive).max(axis=1, keepdims=True) > 0
@@ -131,7 +144,7 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
                               ("failure", exact & ~succeeded)):
             if mask.any():
                 rows.append({"position": pos, "episodes": outcome,
-                             **calibration(q[pos], g, mask)})
+                             **calibration(q[pos], g, mask), **reward_error(r_hat[pos], r, mask)})
     return {"success": float(succeeded.mean()), "gamma": trainer.discount,
             "alive_steps": int(alive.sum()), "exact_steps": int(exact.sum()), "rows": rows}
 
@@ -166,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> None:
           f"steps: success {record['success']:.2f}, {record['exact_steps']} of "
           f"{record['alive_steps']} steps with a known return (γ = {trainer.discount:.3f})")
     print(markdown(record["rows"], ["position", "episodes", "steps", "mean_q", "mean_g", "bias",
-                                    "mae", "corr"]))
+                                    "mae", "corr", "mean_abs_r", "reward_bias", "reward_mae"]))
     print(out)
 
 

@@ -5,7 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.value_error import calibration, critic_values, realised_returns, unknown_tail
+from experiments.value_error import (
+    calibration,
+    realised_returns,
+    reward_error,
+    step_predictions,
+    unknown_tail,
+)
 from seqwm_jax.agent import make_agent
 from seqwm_jax.config import preset
 from seqwm_jax.world_model import EnvSpec
@@ -39,8 +45,14 @@ def _random_steps(key, e, t):
             "truncated": jnp.zeros((e, t))}
 
 
-def test_critic_values_are_those_of_each_step_alone():
-    # One horizon-1 window per executed step: a step's Q must not depend on which other steps
+def test_reward_error_is_against_the_kept_rewards():
+    row = reward_error(np.array([1.0, 0.0, 5.0]), np.array([0.0, -2.0, 0.0]),
+                       np.array([True, True, False]))
+    assert row == {"reward_bias": 1.5, "reward_mae": 1.5, "mean_abs_r": 1.0}
+
+
+def test_step_predictions_are_those_of_each_step_alone():
+    # One horizon-1 window per executed step: a step's Q and R̂ must not depend on which other steps
     # share the batch (a reshaping mistake would mix steps, episodes or agents). Two batches of
     # one shape (one compilation) share only step 1 of episode 1.
     spec = EnvSpec(num_agents=2, obs_size=6, action_size=2, episode_length=50)
@@ -55,10 +67,13 @@ def test_critic_values_are_those_of_each_step_alone():
     steps, others = _random_steps(jax.random.key(3), e, t), _random_steps(jax.random.key(4), e, t)
     shared = {k: v.at[1, 1].set(steps[k][1, 1]) for k, v in others.items() if k != "obs"}
     shared["obs"] = others["obs"].at[1, 1:3].set(steps["obs"][1, 1:3])
-    q = np.asarray(critic_values(wm, cfg.update, params, steps, key))
-    q_shared = np.asarray(critic_values(wm, cfg.update, params, shared, key))
-    assert q.shape == (2, e, t)
-    np.testing.assert_allclose(q_shared[:, 1, 1], q[:, 1, 1], rtol=1e-5, atol=1e-6)
+    pred = step_predictions(wm, cfg.update, params, steps, key)
+    pred_shared = step_predictions(wm, cfg.update, params, shared, key)
     changed = [0, 1, 2, 3, 5]  # every other (episode, step), flattened
-    assert np.abs(q_shared.reshape(2, -1)[:, changed] - q.reshape(2, -1)[:, changed]).min() > 1e-4
-    assert np.abs(q.reshape(2, -1)[:, changed] - q[:, 1, 1:2]).min() > 1e-4  # steps do differ
+    for name in ("q", "reward"):
+        x, x_shared = np.asarray(pred[name]), np.asarray(pred_shared[name])
+        assert x.shape == (2, e, t), name
+        np.testing.assert_allclose(x_shared[:, 1, 1], x[:, 1, 1], rtol=1e-5, atol=1e-6)
+        flat, flat_shared = x.reshape(2, -1)[:, changed], x_shared.reshape(2, -1)[:, changed]
+        assert np.abs(flat_shared - flat).min() > 1e-4, name
+        assert np.abs(flat - x[:, 1, 1:2]).min() > 1e-4, name  # steps do differ
