@@ -20,7 +20,7 @@ same steps, ``R̂_i(E_i(o_t), a_t, e_t^i) − r_t`` (bias and mean absolute erro
 |r_t| for scale), which tells a failing critic from a failing model.
 
     python -m experiments.value_error RUN_DIR [--seed-index K] [--episodes 32]
-        [--max-tail 0.05] [--out RUN_DIR/value_error_seedK.json]
+        [--max-tail 0.05] [--split-term collision] [--out RUN_DIR/value_error_seedK.json]
 """
 
 from __future__ import annotations
@@ -71,12 +71,13 @@ def unknown_tail(terminated: jax.Array, alive: jax.Array, gamma: float) -> jax.A
 
 def play(trainer: Trainer, params: Any, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
     """``episodes`` evaluation episodes: obs (E, T+1, n, O) (reset, then each step's next
-    observation: the evaluation env does not auto-reset), action (E, T, n, A) and
-    reward/terminated/truncated/success/alive (E, T)."""
+    observation: the evaluation env does not auto-reset), action (E, T, n, A),
+    reward/terminated/truncated/success/alive (E, T) and the env's metrics, its scaled reward
+    terms among them, under ``terms`` (each (E, T))."""
     def emit(state, acts, info):
         return {"next_obs": state.obs, "action": acts, "reward": state.reward,
                 "terminated": state.done, "truncated": state.truncated,
-                "success": state.info["success"]}
+                "success": state.info["success"], "terms": state.metrics}
 
     def episode(p, k):
         first, steps = planner_episode(trainer.eval_env, trainer.wm, trainer.cfg.planner, p, k,
@@ -123,8 +124,10 @@ def reward_error(r_hat: np.ndarray, r: np.ndarray, keep: np.ndarray) -> dict[str
 
 
 def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
-            max_tail: float) -> dict[str, Any]:
-    """The calibration rows of one team (module docstring)."""
+            max_tail: float, split_term: str | None = None) -> dict[str, Any]:
+    """The calibration rows of one team (module docstring); with ``split_term`` (a reward
+    term of the task) each row again for the steps where that term is nonzero and where it
+    is zero (column ``term``)."""
     k_play, k_q = jax.random.split(key)
     steps = play(trainer, params, k_play, episodes)
     ended = jnp.maximum(steps["terminated"], steps["truncated"])
@@ -138,15 +141,35 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
     g, alive = np.asarray(g), np.asarray(steps["alive"]) > 0
     exact = alive & (np.asarray(tail) <= max_tail)
     succeeded = (np.asarray(steps["success"]) * alive).max(axis=1, keepdims=True) > 0
+    splits = {"any": np.ones_like(alive)}
+    if split_term is not None:
+        if split_term not in steps["terms"]:
+            raise ValueError(f"--split-term: {split_term!r} is not a reward term of "
+                             f"{trainer.cfg.task!r} ({sorted(steps['terms'])})")
+        on = np.asarray(steps["terms"][split_term]) != 0
+        splits.update({f"{split_term} != 0": on, f"{split_term} = 0": ~on})
+    return {"success": float(succeeded.mean()), "gamma": trainer.discount,
+            "alive_steps": int(alive.sum()), "exact_steps": int(exact.sum()),
+            "rows": calibration_rows(q, r_hat, r, g, exact, succeeded, splits)}
+
+
+def calibration_rows(q: np.ndarray, r_hat: np.ndarray, r: np.ndarray, g: np.ndarray,
+                     exact: np.ndarray, succeeded: np.ndarray,
+                     splits: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    """One row per position in the order (``q``, ``r_hat``: (n, E, T)), step subset of
+    ``splits`` (name -> (E, T) bool) and episode outcome (``succeeded``: (E, 1)), over the
+    ``exact`` steps (known return); empty subsets are left out."""
     rows = []
     for pos in range(q.shape[0]):
-        for outcome, mask in (("all", exact), ("success", exact & succeeded),
-                              ("failure", exact & ~succeeded)):
-            if mask.any():
-                rows.append({"position": pos, "episodes": outcome,
-                             **calibration(q[pos], g, mask), **reward_error(r_hat[pos], r, mask)})
-    return {"success": float(succeeded.mean()), "gamma": trainer.discount,
-            "alive_steps": int(alive.sum()), "exact_steps": int(exact.sum()), "rows": rows}
+        for term, where in splits.items():
+            for outcome, episodes in (("all", exact), ("success", exact & succeeded),
+                                      ("failure", exact & ~succeeded)):
+                mask = episodes & where
+                if mask.any():
+                    rows.append({"position": pos, "episodes": outcome, "term": term,
+                                 **calibration(q[pos], g, mask),
+                                 **reward_error(r_hat[pos], r, mask)})
+    return rows
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -157,6 +180,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--max-tail", type=float, default=0.05,
                         help="largest weight of an unknown time-out tail for a step to count")
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes")
+    parser.add_argument("--split-term", help="also report the steps where this reward term "
+                                             "is nonzero and zero apart (e.g. collision)")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/value_error_seed<K>.json)")
     args = parser.parse_args(argv)
     if not 0.0 <= args.max_tail <= 1.0:
@@ -167,7 +192,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     precision = cfg.train.matmul_precision  # the run's, as its own evaluation used
     with jax.default_matmul_precision(None if precision == "default" else precision):
         record = measure(trainer, params, jax.random.key(args.seed), args.episodes,
-                         args.max_tail)
+                         args.max_tail, args.split_term)
     record.update(task=cfg.task, n_step=cfg.update.n_step, td_lambda=cfg.update.td_lambda,
                   env_steps=env_steps,
                   seed_index=args.seed_index, episodes=args.episodes, max_tail=args.max_tail)
@@ -178,8 +203,9 @@ def main(argv: Sequence[str] | None = None) -> None:
           f"{args.seed_index}, {env_steps} env "
           f"steps: success {record['success']:.2f}, {record['exact_steps']} of "
           f"{record['alive_steps']} steps with a known return (γ = {trainer.discount:.3f})")
-    print(markdown(record["rows"], ["position", "episodes", "steps", "mean_q", "mean_g", "bias",
-                                    "mae", "corr", "mean_abs_r", "reward_bias", "reward_mae"]))
+    print(markdown(record["rows"], ["position", "episodes", "term", "steps", "mean_q", "mean_g",
+                                    "bias", "mae", "corr", "mean_abs_r", "reward_bias",
+                                    "reward_mae"]))
     print(out)
 
 

@@ -7,6 +7,7 @@ import numpy as np
 
 from experiments.value_error import (
     calibration,
+    calibration_rows,
     realised_returns,
     reward_error,
     step_predictions,
@@ -35,6 +36,25 @@ def test_calibration_reports_bias_error_and_correlation():
     row = calibration(q, g, np.array([True, True, True, False]))
     assert row["steps"] == 3 and row["bias"] == 0.0 and row["mae"] == 2 / 3
     assert row["mean_q"] == 2.0 and abs(row["corr"] - 1.0) < 1e-9
+
+
+def test_rows_split_by_position_steps_and_outcome():
+    # 1 agent, 2 episodes (the first succeeds) of 2 steps; the second step of each has a
+    # nonzero term; the last step's return is unknown.
+    q = np.array([[[1.0, 2.0], [3.0, 4.0]]])
+    r_hat, r = q - 1.0, np.zeros((2, 2))
+    g = np.array([[0.0, 2.0], [3.0, 0.0]])
+    exact = np.array([[True, True], [True, False]])
+    succeeded = np.array([[True], [False]])
+    on = np.array([[False, True], [False, True]])
+    rows = calibration_rows(q, r_hat, r, g, exact, succeeded,
+                            {"any": np.ones_like(on), "t != 0": on, "t = 0": ~on})
+    key = lambda row: (row["term"], row["episodes"])  # noqa: E731
+    got = {key(row): (row["steps"], row["bias"], row["reward_bias"]) for row in rows}
+    assert got == {("any", "all"): (3, 1 / 3, 1.0), ("any", "success"): (2, 0.5, 0.5),
+                   ("any", "failure"): (1, 0.0, 2.0), ("t != 0", "all"): (1, 0.0, 1.0),
+                   ("t != 0", "success"): (1, 0.0, 1.0), ("t = 0", "all"): (2, 0.5, 1.0),
+                   ("t = 0", "success"): (1, 1.0, 0.0), ("t = 0", "failure"): (1, 0.0, 2.0)}
 
 
 def _random_steps(key, e, t):
