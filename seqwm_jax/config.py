@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 MessageMode = Literal["seq", "dec", "cen"]
+TwoHotSpace = Literal["symlog", "value"]
 PlannerMode = Literal["sequential", "blocking_free"]
 MatmulPrecision = Literal["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"]
 
@@ -65,6 +66,12 @@ class WorldModelConfig:
     """Critic ensemble heads per agent; TD targets use the min of 2 random heads."""
     num_bins: int = 101
     """Bins of the two-hot discrete regression of reward and Q (in symlog space)."""
+    two_hot_space: TwoHotSpace = "symlog"
+    """Where the two-hot is linear, on the same symlog-spaced bins. 'symlog' (TD-MPC2, the
+    paper): mass linear in symlog(y), the value read as symexp of the expected bin centre, so
+    an uncertain prediction reads symexp(E[symlog y]), above E[y] for negative targets and
+    below it for positive ones. 'value': mass linear in y over the bin values symexp(centre),
+    the value read as their expectation, so a mixture of targets reads their mean."""
     vmin: float = -10.0
     """Lower edge of the two-hot support, in symlog space."""
     vmax: float = 10.0
@@ -96,6 +103,7 @@ class WorldModelConfig:
         if not self.log_std_min < self.log_std_max:
             raise ValueError("WorldModelConfig.log_std_min must be < log_std_max")
         _one_of(self, "message_mode", ("seq", "dec", "cen"))
+        _one_of(self, "two_hot_space", ("symlog", "value"))
 
 
 @dataclass(frozen=True)

@@ -51,11 +51,41 @@ def two_hot_inv(logits: jax.Array, num_bins: int, vmin: float, vmax: float) -> j
     return symexp(jnp.sum(probs * bin_centers(num_bins, vmin, vmax), axis=-1))
 
 
+def two_hot_linear(x: jax.Array, num_bins: int, vmin: float, vmax: float) -> jax.Array:
+    """Two-hot encoding of ``x`` itself over the support's values ``symexp(bin_centers)``:
+    ``(...,) -> (..., num_bins)``.
+
+    The same symlog-spaced support as :func:`two_hot`, but the mass is split linearly in
+    ``x``, so that the expectation over the support values recovers ``x`` (clipped to the
+    support). Being linear in ``x``, the average encoding of many targets decodes to their
+    mean, where :func:`two_hot` decodes to ``symexp(mean symlog)`` (a Jensen gap: above
+    the mean of negative targets, below that of positive ones).
+    """
+    values = symexp(bin_centers(num_bins, vmin, vmax))
+    x = jnp.clip(x, values[0], values[-1])
+    width = (vmax - vmin) / (num_bins - 1)
+    lower = jnp.clip(jnp.floor((symlog(x) - vmin) / width), 0, num_bins - 2).astype(jnp.int32)
+    lo, hi = values[lower], values[lower + 1]
+    upper_weight = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return (jax.nn.one_hot(lower, num_bins) * (1.0 - upper_weight)[..., None]
+            + jax.nn.one_hot(lower + 1, num_bins) * upper_weight[..., None])
+
+
+def two_hot_linear_inv(logits: jax.Array, num_bins: int, vmin: float,
+                       vmax: float) -> jax.Array:
+    """Expected value under :func:`two_hot_linear`: ``(..., num_bins) -> (...,)``, the
+    softmax's expectation over the support values ``symexp(bin_centers)``."""
+    probs = jax.nn.softmax(logits, axis=-1)
+    return jnp.sum(probs * symexp(bin_centers(num_bins, vmin, vmax)), axis=-1)
+
+
 def soft_ce(logits: jax.Array, target: jax.Array, num_bins: int, vmin: float,
-            vmax: float) -> jax.Array:
-    """Cross-entropy between ``logits`` (..., num_bins) and the two-hot of ``target`` (...,)."""
+            vmax: float, linear: bool = False) -> jax.Array:
+    """Cross-entropy between ``logits`` (..., num_bins) and the two-hot of ``target`` (...,):
+    :func:`two_hot`, or with ``linear`` :func:`two_hot_linear`."""
+    encode = two_hot_linear if linear else two_hot
     log_probs = jax.nn.log_softmax(logits, axis=-1)
-    return -jnp.sum(two_hot(target, num_bins, vmin, vmax) * log_probs, axis=-1)
+    return -jnp.sum(encode(target, num_bins, vmin, vmax) * log_probs, axis=-1)
 
 
 def simnorm(x: jax.Array, group_size: int) -> jax.Array:

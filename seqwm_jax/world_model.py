@@ -157,12 +157,19 @@ class WorldModel:
         return action, {"mean": mean, "log_prob": log_prob, "log_std": log_std}
 
     def to_scalar(self, logits: jax.Array) -> jax.Array:
-        """Discrete-regression logits ``(..., num_bins)`` to values ``(...,)`` (two-hot inverse)."""
-        return math.two_hot_inv(logits, self.cfg.num_bins, self.cfg.vmin, self.cfg.vmax)
+        """Discrete-regression logits ``(..., num_bins)`` to values ``(...,)`` (two-hot
+        inverse, in the space of ``WorldModelConfig.two_hot_space``)."""
+        inverse = math.two_hot_linear_inv if self._linear_two_hot else math.two_hot_inv
+        return inverse(logits, self.cfg.num_bins, self.cfg.vmin, self.cfg.vmax)
 
     def soft_ce(self, logits: jax.Array, target: jax.Array) -> jax.Array:
-        """Soft cross-entropy against two-hot(symlog(target)): ``-> (...,)``."""
-        return math.soft_ce(logits, target, self.cfg.num_bins, self.cfg.vmin, self.cfg.vmax)
+        """Soft cross-entropy against the two-hot of ``target``: ``-> (...,)``."""
+        return math.soft_ce(logits, target, self.cfg.num_bins, self.cfg.vmin, self.cfg.vmax,
+                            linear=self._linear_two_hot)
+
+    @property
+    def _linear_two_hot(self) -> bool:
+        return self.cfg.two_hot_space == "value"
 
 
 def agent_params(team: Params, i: jax.Array | int) -> Params:

@@ -15,6 +15,7 @@ from seqwm_jax.config import Config, TrainConfig, env_overrides, preset
     ({"planner.cutoff_ratio": 0.7}, "PlannerConfig.cutoff_ratio"),
     ({"planner.num_elites": 10_000}, "PlannerConfig.num_elites"),
     ({"model.message_mode": "broadcast"}, "message_mode"),
+    ({"model.two_hot_space": "linear"}, "WorldModelConfig.two_hot_space"),
 ])
 def test_bad_option_names_the_field(override, named):
     with pytest.raises(ValueError, match=named.replace(".", r"\.")):

@@ -17,6 +17,8 @@ BINS, VMIN, VMAX = 101, -10.0, 10.0  # the paper's support: bin width 0.2 in sym
 two_hot = jax.jit(lambda x: math.two_hot(x, BINS, VMIN, VMAX))
 two_hot_inv = jax.jit(lambda logits: math.two_hot_inv(logits, BINS, VMIN, VMAX))
 soft_ce = jax.jit(lambda logits, t: math.soft_ce(logits, t, BINS, VMIN, VMAX))
+two_hot_linear = jax.jit(lambda x: math.two_hot_linear(x, BINS, VMIN, VMAX))
+two_hot_linear_inv = jax.jit(lambda logits: math.two_hot_linear_inv(logits, BINS, VMIN, VMAX))
 symlog, symexp = jax.jit(math.symlog), jax.jit(math.symexp)
 
 
@@ -65,6 +67,41 @@ def test_two_hot_inv_recovers_value():
     logits = jnp.log(two_hot(x))  # -inf outside the two bins
     np.testing.assert_allclose(two_hot_inv(logits), x, rtol=2e-4,
                                atol=1e-5)
+
+
+def test_linear_two_hot_is_exact_in_value_space_and_clips():
+    x = jnp.array([-2e4, -61.0, -2.0, -0.3, 0.0, 1e-3, 0.3, 2.5, 80.0, 1e6])
+    th = np.asarray(two_hot_linear(x))
+    np.testing.assert_allclose(th.sum(-1), 1.0, atol=1e-6)
+    assert th.min() >= 0.0 and np.all(np.count_nonzero(th > 1e-7, axis=-1) <= 2)
+    values = np.asarray(math.symexp(math.bin_centers(BINS, VMIN, VMAX)))
+    np.testing.assert_allclose(th @ values, np.clip(x, values[0], values[-1]), rtol=1e-5,
+                               atol=1e-6)
+    # The neighbouring bins are two_hot's: only the split between them differs.
+    np.testing.assert_array_equal(th > 1e-5, np.asarray(two_hot(x)) > 1e-5)
+    logits = jnp.log(jnp.asarray(th))
+    np.testing.assert_allclose(two_hot_linear_inv(logits), th @ values, rtol=1e-5, atol=1e-6)
+
+
+def test_a_mixture_of_targets_decodes_to_its_mean_only_in_value_space():
+    # Half the samples of a state end in a collision (-2), half not (+0.3): the best
+    # prediction under soft CE is the average encoding. The symlog two-hot reads it as
+    # symexp(mean symlog) = -0.52, above the mean -0.85; the linear one reads the mean.
+    targets = jnp.array([-2.0, 0.3])
+    symlog_read = two_hot_inv(jnp.log(jnp.mean(two_hot(targets), axis=0)))
+    linear_read = two_hot_linear_inv(jnp.log(jnp.mean(two_hot_linear(targets), axis=0)))
+    np.testing.assert_allclose(symlog_read, math.symexp(jnp.mean(math.symlog(targets))),
+                               rtol=1e-4)
+    assert float(symlog_read) > -0.6
+    np.testing.assert_allclose(linear_read, -0.85, rtol=1e-4)
+
+
+def test_linear_soft_ce_is_minimal_at_the_target():
+    target = jnp.array(-2.0)
+    exact = jnp.log(two_hot_linear(target) + 1e-30)
+    grad = jax.jit(jax.grad(lambda lg: math.soft_ce(lg, target, BINS, VMIN, VMAX,
+                                                    linear=True)))(exact)
+    np.testing.assert_allclose(grad, 0.0, atol=1e-6)
 
 
 def test_soft_ce_is_minimal_at_the_target():

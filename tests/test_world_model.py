@@ -16,7 +16,7 @@ import pytest
 from conftest import FAST_COMPILE
 
 from seqwm_jax import agent as A
-from seqwm_jax import message
+from seqwm_jax import math, message
 from seqwm_jax.config import UpdateConfig, WorldModelConfig
 from seqwm_jax.types import Batch
 from seqwm_jax.world_model import EnvSpec, WorldModel, agent_params
@@ -256,3 +256,18 @@ def test_q_value_uses_two_distinct_random_heads():
         np.testing.assert_allclose(low, np.minimum(every[i], every[j]), atol=1e-5)
         seen.add(pairs[0])
     assert len(seen) == 10  # every pair of distinct heads gets drawn
+
+
+@pytest.mark.parametrize("space", ["symlog", "value"])
+def test_the_two_hot_space_reads_its_own_encoding(space):
+    # Reward and Q heads read and train in one space: a head whose softmax is the encoding
+    # of y reads y, and its soft CE there is at its minimum (the encoding's entropy).
+    cfg = WorldModelConfig(latent_dim=16, mlp_dim=32, num_q=2, num_bins=21, two_hot_space=space)
+    wm = WorldModel(cfg, SPEC)
+    encode = math.two_hot_linear if space == "value" else math.two_hot
+    y = jnp.array([-61.0, -2.0, 0.3, 25.0])
+    target = encode(y, cfg.num_bins, cfg.vmin, cfg.vmax)
+    logits = jnp.log(target + 1e-30)
+    np.testing.assert_allclose(jax.jit(wm.to_scalar)(logits), y, rtol=1e-4)
+    entropy = -jnp.sum(jnp.where(target > 0, target * jnp.log(target), 0.0), axis=-1)
+    np.testing.assert_allclose(jax.jit(wm.soft_ce)(logits, y), entropy, atol=1e-5)
