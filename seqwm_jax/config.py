@@ -14,6 +14,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -294,15 +295,21 @@ class Config:
 
 def env_overrides(cfg: Config) -> dict[str, Any]:
     """Parses ``cfg.env_options`` (``NAME=VALUE``) into keyword overrides for envs_mjx.make."""
+    return parse_assignments(cfg.env_options, "Config.env_options")
+
+
+def parse_assignments(items: Sequence[str], what: str) -> dict[str, Any]:
+    """``NAME=VALUE`` strings -> ``{NAME: value}``, each value a Python literal or else the bare
+    string (a mode name); a malformed item raises ``ValueError`` naming ``what``."""
     out: dict[str, Any] = {}
-    for item in cfg.env_options:
+    for item in items:
         name, sep, value = item.partition("=")
         if not sep or not name:
-            raise ValueError(f"Config.env_options entries must be NAME=VALUE, got {item!r}")
+            raise ValueError(f"{what} entries must be NAME=VALUE, got {item!r}")
         try:
             out[name] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            out[name] = value  # a bare string such as a mode name
+            out[name] = value
     return out
 
 

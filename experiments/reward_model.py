@@ -1,0 +1,143 @@
+"""The reward model on the training data: a trained team's, and fresh ones trained offline.
+
+``experiments/value_error.py --split-term collision`` measures the reward model on the
+planner's own evaluation episodes. Whether its errors are the planner's doing (plans steer to
+where the model is wrong) or the model's (it cannot fit the reward at all) needs the same
+measurement on the data it was trained on. This reads the replay buffers of a training job's
+last checkpoint and reports, per position in the index order, the reward model's bias
+``R̂_i(E_i(o_t), a_t, e_t^i) − r_t`` and mean absolute error over every stored transition,
+split by ``r_t < --threshold`` (on Gate, the steps with a contact: the collision term is −2):
+
+* ``team``: the team's own reward models on their own seed's buffer;
+* ``--fresh VARIANT ...``: fresh models (the run's config with the variant's overrides, e.g.
+  ``update.reward_coef=1.0`` or ``model.latent_dim=64,model.mlp_dim=128``; ``control`` for
+  none) trained with the trainer's own update for ``--updates`` updates on seed 0's buffer
+  and measured on seed 1's, the same data for every variant: can the model learn the reward
+  at all at these sizes, and what helps?
+
+    python -m experiments.reward_model RUN_DIR [--threshold -1] [--fresh control ...]
+        [--updates 3000] [--out RUN_DIR/reward_model.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.wm_error import open_loop_predictions
+from seqwm_jax import checkpoint, replay
+from seqwm_jax.agent import make_agent
+from seqwm_jax.config import Config, parse_assignments, replace
+from seqwm_jax.train import Trainer, load_config, replay_updates
+from seqwm_jax.types import Batch
+from seqwm_jax.world_model import WorldModel
+
+_CHUNK = 100  # updates per jitted call
+
+
+def as_batch(buffer: replay.ReplayBuffer) -> Batch:
+    """Every stored transition as one horizon-1 window: obs (2, L E, n, O), the rest (1, L E)."""
+    d = buffer.data
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    return Batch(obs=jnp.stack([flat(d.obs), flat(d.next_obs)]), action=flat(d.action)[None],
+                 reward=flat(d.reward)[None], terminated=flat(d.terminated)[None],
+                 truncated=(flat(d.end) * (1.0 - flat(d.terminated)))[None])
+
+
+def reward_errors(wm: WorldModel, cfg: Config, params: Any, batch: Batch,
+                  threshold: float) -> dict[str, dict[str, Any]]:
+    """Per position: bias and mean absolute error of R̂ over the batch's transitions with
+    ``r < threshold`` and the others."""
+    ucfg = dataclasses.replace(cfg.update, batch_size=batch.reward.shape[1])
+    order = jnp.arange(wm.spec.num_agents)
+    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
+                                                                 jax.random.key(0))
+    r_hat, r = np.asarray(pred["reward"][:, 0]), np.asarray(batch.reward[0])
+    out = {}
+    for name, mask in ((f"r < {threshold:g}", r < threshold),
+                       (f"r >= {threshold:g}", r >= threshold)):
+        err = r_hat[:, mask] - r[mask]  # (n, steps)
+        out[name] = {"steps": int(mask.sum()), "mean_r": float(r[mask].mean()) if mask.any()
+                     else None, "bias": err.mean(axis=1).tolist() if mask.any() else None,
+                     "mae": np.abs(err).mean(axis=1).tolist() if mask.any() else None}
+    return out
+
+
+def parse_variant(text: str) -> dict[str, Any]:
+    """``"update.reward_coef=1.0,model.mlp_dim=128"`` -> overrides (``control``: none)."""
+    return {} if text == "control" else parse_assignments(text.split(","), "--fresh")
+
+
+def train_fresh(cfg: Config, spec: Any, buffer: replay.ReplayBuffer, updates: int,
+                key: jax.Array) -> tuple[WorldModel, Any, float]:
+    """A fresh team trained with the trainer's update on a fixed buffer; returns its world
+    model, parameters and training seconds (compilation included)."""
+    k_init, k_train = jax.random.split(key)
+    wm, agent = make_agent(cfg, spec, k_init)
+    window = cfg.update.horizon + cfg.update.n_step - 1
+    step = jax.jit(lambda agent, k: replay_updates(wm, cfg.update, agent, buffer, k, _CHUNK,
+                                                   window))
+    start = time.perf_counter()
+    for k in jax.random.split(k_train, -(-updates // _CHUNK)):
+        agent, _ = step(agent, k)
+    jax.block_until_ready(agent)
+    return wm, agent.params, time.perf_counter() - start
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--threshold", type=float, default=-1.0,
+                        help="split the transitions at this reward")
+    parser.add_argument("--fresh", nargs="*", default=[],
+                        help="config overrides of fresh models, one comma-separated set each")
+    parser.add_argument("--updates", type=int, default=3000)
+    parser.add_argument("--out", help="JSON path (default RUN_DIR/reward_model.json)")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.run_dir)
+    trainer = Trainer(cfg)
+    state = checkpoint.restore(args.run_dir, trainer.init(jax.random.key(cfg.seed)),
+                               only=("agent", "buffer", "env_steps"))[0]
+    seeds = int(np.size(state.env_steps))
+    at = lambda tree, k: jax.tree.map(lambda x: x[k], tree)  # noqa: E731
+    record: dict[str, Any] = {"run_dir": args.run_dir, "task": cfg.task,
+                              "env_steps": np.asarray(state.env_steps).tolist(),
+                              "threshold": args.threshold, "team": [], "fresh": {}}
+    out = args.out or os.path.join(args.run_dir, "reward_model.json")
+
+    def save() -> None:
+        with open(out, "w") as f:
+            json.dump(record, f, indent=1)
+
+    for k in range(seeds):
+        batch = as_batch(at(state.buffer, k))
+        record["team"].append(reward_errors(trainer.wm, cfg, at(state.agent.params, k), batch,
+                                            args.threshold))
+        print("team", k, record["team"][-1], flush=True)
+        save()
+    if args.fresh and seeds < 2:
+        parser.error("--fresh trains on seed 0's buffer and tests on seed 1's: the run needs "
+                     "two seeds")
+    for text in args.fresh:
+        variant = replace(cfg, **parse_variant(text))
+        wm, params, seconds = train_fresh(variant, trainer.spec, at(state.buffer, 0),
+                                          args.updates, jax.random.key(1))
+        record["fresh"][text] = {"updates": args.updates, "train_s": seconds,
+                                 **reward_errors(wm, variant, params,
+                                                 as_batch(at(state.buffer, 1)), args.threshold)}
+        print("fresh", text, record["fresh"][text], flush=True)
+        save()
+    print(out)
+
+
+if __name__ == "__main__":
+    main()
