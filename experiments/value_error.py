@@ -20,7 +20,8 @@ same steps, ``R̂_i(E_i(o_t), a_t, e_t^i) − r_t`` (bias and mean absolute erro
 |r_t| for scale), which tells a failing critic from a failing model.
 
     python -m experiments.value_error RUN_DIR [--seed-index K] [--episodes 32]
-        [--max-tail 0.05] [--split-term collision] [--out RUN_DIR/value_error_seedK.json]
+        [--max-tail 0.05] [--split-term collision] [--read-space value]
+        [--out RUN_DIR/value_error_seedK.json]
 """
 
 from __future__ import annotations
@@ -124,10 +125,13 @@ def reward_error(r_hat: np.ndarray, r: np.ndarray, keep: np.ndarray) -> dict[str
 
 
 def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
-            max_tail: float, split_term: str | None = None) -> dict[str, Any]:
+            max_tail: float, split_term: str | None = None,
+            read_space: str | None = None) -> dict[str, Any]:
     """The calibration rows of one team (module docstring); with ``split_term`` (a reward
     term of the task) each row again for the steps where that term is nonzero and where it
-    is zero (column ``term``)."""
+    is zero (column ``term``). ``read_space`` reads the reward and critic heads' logits in
+    that ``WorldModelConfig.two_hot_space`` instead of the run's own (the planner still
+    plays with its own): how much of an error is the decode's."""
     k_play, k_q = jax.random.split(key)
     steps = play(trainer, params, k_play, episodes)
     ended = jnp.maximum(steps["terminated"], steps["truncated"])
@@ -135,7 +139,10 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
                                                          trainer.discount)
     tail = jax.vmap(unknown_tail, in_axes=(0, 0, None))(steps["terminated"], steps["alive"],
                                                         trainer.discount)
-    pred = step_predictions(trainer.wm, trainer.cfg.update, params, steps, k_q)
+    wm = trainer.wm
+    if read_space is not None:
+        wm = dataclasses.replace(wm, cfg=dataclasses.replace(wm.cfg, two_hot_space=read_space))
+    pred = step_predictions(wm, trainer.cfg.update, params, steps, k_q)
     q, r_hat = np.asarray(pred["q"]), np.asarray(pred["reward"])
     r = np.asarray(steps["reward"])
     g, alive = np.asarray(g), np.asarray(steps["alive"]) > 0
@@ -182,6 +189,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes")
     parser.add_argument("--split-term", help="also report the steps where this reward term "
                                              "is nonzero and zero apart (e.g. collision)")
+    parser.add_argument("--read-space", choices=["symlog", "value"],
+                        help="read the heads in this two-hot space (default: the run's own)")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/value_error_seed<K>.json)")
     args = parser.parse_args(argv)
     if not 0.0 <= args.max_tail <= 1.0:
@@ -192,8 +201,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     precision = cfg.train.matmul_precision  # the run's, as its own evaluation used
     with jax.default_matmul_precision(None if precision == "default" else precision):
         record = measure(trainer, params, jax.random.key(args.seed), args.episodes,
-                         args.max_tail, args.split_term)
+                         args.max_tail, args.split_term, args.read_space)
     record.update(task=cfg.task, n_step=cfg.update.n_step, td_lambda=cfg.update.td_lambda,
+                  read_space=args.read_space or cfg.model.two_hot_space,
                   env_steps=env_steps,
                   seed_index=args.seed_index, episodes=args.episodes, max_tail=args.max_tail)
     out = args.out or os.path.join(args.run_dir, f"value_error_seed{args.seed_index}.json")
