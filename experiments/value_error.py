@@ -132,6 +132,10 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
     is zero (column ``term``). ``read_space`` reads the reward and critic heads' logits in
     that ``WorldModelConfig.two_hot_space`` instead of the run's own (the planner still
     plays with its own): how much of an error is the decode's."""
+    terms = trainer.eval_env.unwrapped.reward_terms
+    if split_term is not None and split_term not in terms:  # before minutes of play
+        raise ValueError(f"--split-term: {split_term!r} is not a reward term of "
+                         f"{trainer.cfg.task!r} {terms}")
     k_play, k_q = jax.random.split(key)
     steps = play(trainer, params, k_play, episodes)
     ended = jnp.maximum(steps["terminated"], steps["truncated"])
@@ -150,9 +154,6 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
     succeeded = (np.asarray(steps["success"]) * alive).max(axis=1, keepdims=True) > 0
     splits = {"any": np.ones_like(alive)}
     if split_term is not None:
-        if split_term not in steps["terms"]:
-            raise ValueError(f"--split-term: {split_term!r} is not a reward term of "
-                             f"{trainer.cfg.task!r} ({sorted(steps['terms'])})")
         on = np.asarray(steps["terms"][split_term]) != 0
         splits.update({f"{split_term} != 0": on, f"{split_term} = 0": ~on})
     return {"success": float(succeeded.mean()), "gamma": trainer.discount,
