@@ -22,7 +22,6 @@ split by ``r_t < --threshold`` (on Gate, the steps with a contact: the collision
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import time
@@ -33,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.wm_error import open_loop_predictions
+from experiments.value_error import window_predictions
 from seqwm_jax import checkpoint, replay
 from seqwm_jax.agent import make_agent
 from seqwm_jax.config import Config, parse_assignments, replace
@@ -56,19 +55,19 @@ def as_batch(buffer: replay.ReplayBuffer) -> Batch:
 def reward_errors(wm: WorldModel, cfg: Config, params: Any, batch: Batch,
                   threshold: float) -> dict[str, dict[str, Any]]:
     """Per position: bias and mean absolute error of R̂ over the batch's transitions with
-    ``r < threshold`` and the others."""
-    ucfg = dataclasses.replace(cfg.update, batch_size=batch.reward.shape[1])
-    order = jnp.arange(wm.spec.num_agents)
-    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
-                                                                 jax.random.key(0))
+    ``r < threshold`` and the others (``None`` where a side has no transition)."""
+    pred = window_predictions(wm, cfg.update, params, batch, jax.random.key(0))
     r_hat, r = np.asarray(pred["reward"][:, 0]), np.asarray(batch.reward[0])
     out = {}
     for name, mask in ((f"r < {threshold:g}", r < threshold),
                        (f"r >= {threshold:g}", r >= threshold)):
-        err = r_hat[:, mask] - r[mask]  # (n, steps)
-        out[name] = {"steps": int(mask.sum()), "mean_r": float(r[mask].mean()) if mask.any()
-                     else None, "bias": err.mean(axis=1).tolist() if mask.any() else None,
-                     "mae": np.abs(err).mean(axis=1).tolist() if mask.any() else None}
+        row: dict[str, Any] = {"steps": int(mask.sum()), "mean_r": None, "bias": None,
+                               "mae": None}
+        if mask.any():
+            err = r_hat[:, mask] - r[mask]  # (n, steps)
+            row.update(mean_r=float(r[mask].mean()), bias=err.mean(axis=1).tolist(),
+                       mae=np.abs(err).mean(axis=1).tolist())
+        out[name] = row
     return out
 
 

@@ -101,11 +101,18 @@ def step_predictions(wm: WorldModel, ucfg: UpdateConfig, params: Any,
                   action=flat(steps["action"])[None], reward=flat(steps["reward"])[None],
                   terminated=flat(steps["terminated"])[None],
                   truncated=flat(steps["truncated"])[None])
-    ucfg = dataclasses.replace(ucfg, batch_size=e * t)
-    order = jnp.arange(wm.spec.num_agents)
-    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
-                                                                 key)
+    pred = window_predictions(wm, ucfg, params, batch, key)
     return {"q": pred["q"].reshape(-1, e, t), "reward": pred["reward"][:, 0].reshape(-1, e, t)}
+
+
+def window_predictions(wm: WorldModel, ucfg: UpdateConfig, params: Any, batch: Batch,
+                       key: jax.Array) -> dict[str, jax.Array]:
+    """:func:`~experiments.wm_error.open_loop_predictions` in the index order for a batch of
+    any size (its ``B`` replaces ``ucfg.batch_size``), jitted."""
+    ucfg = dataclasses.replace(ucfg, batch_size=batch.reward.shape[1])
+    order = jnp.arange(wm.spec.num_agents)
+    return jax.jit(open_loop_predictions, static_argnums=(0, 1))(wm, ucfg, params, batch, order,
+                                                                 key)
 
 
 def calibration(q: np.ndarray, g: np.ndarray, keep: np.ndarray) -> dict[str, float]:
