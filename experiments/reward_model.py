@@ -12,11 +12,15 @@ split by ``r_t < --threshold`` (on Gate, the steps with a contact: the collision
 * ``--fresh VARIANT ...``: fresh models (the run's config with the variant's overrides, e.g.
   ``update.reward_coef=1.0`` or ``model.latent_dim=64,model.mlp_dim=128``; ``control`` for
   none) trained with the trainer's own update for ``--updates`` updates on seed 0's buffer
-  and measured on seed 1's, the same data for every variant: can the model learn the reward
-  at all at these sizes, and what helps?
+  and measured on seed 1's (the record's split keys) and on the buffer they were trained on
+  (``fit``), the same data for every variant: can the model fit the reward at these sizes,
+  does the fit carry to another team's data, and what helps?
+* ``--probe WIDTH ...``: plain MLPs regressing ``r_t`` on each agent's own ``(o_t, a_t)``
+  (no latent, no message, mean squared error), fitted and measured on the same buffers as
+  ``--fresh``: what the data lets a model of that width fit, the world model's reference.
 
     python -m experiments.reward_model RUN_DIR [--threshold -1] [--fresh control ...]
-        [--updates 3000] [--out RUN_DIR/reward_model.json]
+        [--updates 3000] [--probe 64 256 [--probe-steps 4000]] [--out RUN_DIR/reward_model.json]
 """
 
 from __future__ import annotations
@@ -25,17 +29,19 @@ import argparse
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from experiments.value_error import window_predictions
 from seqwm_jax import checkpoint, replay
 from seqwm_jax.agent import make_agent
 from seqwm_jax.config import Config, parse_assignments, replace
+from seqwm_jax.networks import MLP
 from seqwm_jax.train import Trainer, load_config, replay_updates
 from seqwm_jax.types import Batch
 from seqwm_jax.world_model import WorldModel
@@ -52,12 +58,9 @@ def as_batch(buffer: replay.ReplayBuffer) -> Batch:
                  truncated=(flat(d.end) * (1.0 - flat(d.terminated)))[None])
 
 
-def reward_errors(wm: WorldModel, cfg: Config, params: Any, batch: Batch,
-                  threshold: float) -> dict[str, dict[str, Any]]:
-    """Per position: bias and mean absolute error of R̂ over the batch's transitions with
-    ``r < threshold`` and the others (``None`` where a side has no transition)."""
-    pred = window_predictions(wm, cfg.update, params, batch, jax.random.key(0))
-    r_hat, r = np.asarray(pred["reward"][:, 0]), np.asarray(batch.reward[0])
+def split_errors(r_hat: np.ndarray, r: np.ndarray, threshold: float) -> dict[str, dict[str, Any]]:
+    """Per position: bias and mean absolute error of ``r_hat`` (n, N) against ``r`` (N) over
+    the transitions with ``r < threshold`` and the others (``None`` where a side has none)."""
     out = {}
     for name, mask in ((f"r < {threshold:g}", r < threshold),
                        (f"r >= {threshold:g}", r >= threshold)):
@@ -69,6 +72,60 @@ def reward_errors(wm: WorldModel, cfg: Config, params: Any, batch: Batch,
                        mae=np.abs(err).mean(axis=1).tolist())
         out[name] = row
     return out
+
+
+def reward_errors(wm: WorldModel, cfg: Config, params: Any, batch: Batch,
+                  threshold: float) -> dict[str, dict[str, Any]]:
+    """:func:`split_errors` of the world model's R̂ over the batch's transitions."""
+    pred = window_predictions(wm, cfg.update, params, batch, jax.random.key(0))
+    return split_errors(np.asarray(pred["reward"][:, 0]), np.asarray(batch.reward[0]),
+                        threshold)
+
+
+def probe_inputs(batch: Batch) -> jax.Array:
+    """Each agent's own observation and action, (n, N, O + A): what the first agent's reward
+    model sees, without the latent bottleneck (it gets no message)."""
+    return jnp.concatenate([batch.obs[0], batch.action[0]], axis=-1).swapaxes(0, 1)
+
+
+def train_probe(inputs: jax.Array, reward: jax.Array, width: int, steps: int,
+                key: jax.Array) -> Callable[[jax.Array], jax.Array]:
+    """A plain MLP (two ``width`` layers) regressing ``reward`` (N) on standardised
+    ``inputs`` (N, D) by mean squared error with Adam, batches of 512; returns the fitted
+    predictor of (M, D) inputs. The reference of what the data lets a model fit."""
+    net = MLP((width, width), 1)
+    mean, std = inputs.mean(axis=0), inputs.std(axis=0) + 1e-6
+    x = (inputs - mean) / std
+    k_init, k_steps = jax.random.split(key)
+    optimizer = optax.adam(1e-3)
+
+    def step(carry: tuple[Any, Any], k: jax.Array) -> tuple[tuple[Any, Any], None]:
+        params, opt_state = carry
+        idx = jax.random.randint(k, (512,), 0, x.shape[0])
+        loss = lambda p: jnp.mean((net.apply(p, x[idx])[:, 0] - reward[idx]) ** 2)  # noqa: E731
+        updates, opt_state = optimizer.update(jax.grad(loss)(params), opt_state)
+        return (optax.apply_updates(params, updates), opt_state), None
+
+    params = net.init(k_init, x[:1])
+    (params, _), _ = jax.lax.scan(step, (params, optimizer.init(params)),
+                                  jax.random.split(k_steps, steps))
+    return lambda inp: net.apply(params, (inp - mean) / std)[:, 0]
+
+
+def probe_errors(train: Batch, test: Batch, width: int, steps: int,
+                 threshold: float) -> dict[str, Any]:
+    """One probe per agent (vmapped), fitted on ``train``: :func:`split_errors` on ``test``
+    (the split keys) and on ``train`` (``fit``)."""
+    def fit_and_predict(x: jax.Array, y: jax.Array, k: jax.Array) -> tuple[jax.Array, ...]:
+        predict = train_probe(x, train.reward[0], width, steps, k)
+        return predict(x), predict(y)
+
+    keys = jax.random.split(jax.random.key(2), train.obs.shape[2])
+    on_train, on_test = (np.asarray(p) for p in jax.jit(jax.vmap(fit_and_predict))(
+        probe_inputs(train), probe_inputs(test), keys))  # (n, N) each
+    return {"width": width, "steps": steps,
+            **split_errors(on_test, np.asarray(test.reward[0]), threshold),
+            "fit": split_errors(on_train, np.asarray(train.reward[0]), threshold)}
 
 
 def parse_variant(text: str) -> dict[str, Any]:
@@ -100,6 +157,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--fresh", nargs="*", default=[],
                         help="config overrides of fresh models, one comma-separated set each")
     parser.add_argument("--updates", type=int, default=3000)
+    parser.add_argument("--probe", nargs="*", type=int, default=[],
+                        help="widths of plain-MLP probes (own observation and action -> r)")
+    parser.add_argument("--probe-steps", type=int, default=4000,
+                        help="Adam steps of each probe (batches of 512)")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/reward_model.json)")
     args = parser.parse_args(argv)
     cfg = load_config(args.run_dir)
@@ -110,7 +171,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     at = lambda tree, k: jax.tree.map(lambda x: x[k], tree)  # noqa: E731
     record: dict[str, Any] = {"run_dir": args.run_dir, "task": cfg.task,
                               "env_steps": np.asarray(state.env_steps).tolist(),
-                              "threshold": args.threshold, "team": [], "fresh": {}}
+                              "threshold": args.threshold, "team": [], "fresh": {},
+                              "probe": {}}
     out = args.out or os.path.join(args.run_dir, "reward_model.json")
 
     def save() -> None:
@@ -123,17 +185,25 @@ def main(argv: Sequence[str] | None = None) -> None:
                                             args.threshold))
         print("team", k, record["team"][-1], flush=True)
         save()
-    if args.fresh and seeds < 2:
-        parser.error("--fresh trains on seed 0's buffer and tests on seed 1's: the run needs "
-                     "two seeds")
+    if (args.fresh or args.probe) and seeds < 2:
+        parser.error("--fresh and --probe train on seed 0's buffer and test on seed 1's: the "
+                     "run needs two seeds")
+    if args.fresh or args.probe:
+        train_batch, test_batch = (as_batch(at(state.buffer, k)) for k in (0, 1))
     for text in args.fresh:
         variant = replace(cfg, **parse_variant(text))
         wm, params, seconds = train_fresh(variant, trainer.spec, at(state.buffer, 0),
                                           args.updates, jax.random.key(1))
-        record["fresh"][text] = {"updates": args.updates, "train_s": seconds,
-                                 **reward_errors(wm, variant, params,
-                                                 as_batch(at(state.buffer, 1)), args.threshold)}
+        record["fresh"][text] = {
+            "updates": args.updates, "train_s": seconds,
+            **reward_errors(wm, variant, params, test_batch, args.threshold),
+            "fit": reward_errors(wm, variant, params, train_batch, args.threshold)}
         print("fresh", text, record["fresh"][text], flush=True)
+        save()
+    for width in args.probe:
+        record["probe"][str(width)] = probe_errors(train_batch, test_batch, width,
+                                                   args.probe_steps, args.threshold)
+        print("probe", width, record["probe"][str(width)], flush=True)
         save()
     print(out)
 

@@ -1,11 +1,14 @@
-"""experiments/reward_model.py: every stored transition becomes one window, variants parse."""
+"""experiments/reward_model.py: every stored transition becomes one window, variants parse,
+errors split at the threshold, and a probe fits what its inputs determine."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.reward_model import as_batch, parse_variant
+from experiments.reward_model import as_batch, parse_variant, probe_errors, split_errors
 from seqwm_jax import replay
+from seqwm_jax.types import Batch
 
 
 def test_every_stored_transition_is_one_window_with_its_own_next_observation():
@@ -31,3 +34,28 @@ def test_variants_are_typed_overrides():
         "update.reward_coef": 1.0, "model.two_hot_space": "value"}
     with pytest.raises(ValueError, match="--fresh"):
         parse_variant("model.mlp_dim")
+
+
+def test_split_errors_separate_the_steps_below_the_threshold():
+    r = np.array([-2.0, 0.0, -3.0, 1.0])
+    r_hat = np.array([[-1.0, 0.0, -2.0, 1.0], [-2.0, 0.5, -3.0, 0.5]])  # (n = 2, N = 4)
+    out = split_errors(r_hat, r, threshold=-1.0)
+    assert out["r < -1"]["steps"] == 2 and out["r < -1"]["mean_r"] == -2.5
+    np.testing.assert_allclose(out["r < -1"]["bias"], [1.0, 0.0])
+    np.testing.assert_allclose(out["r >= -1"]["mae"], [0.0, 0.5])
+    assert split_errors(r_hat, r, threshold=-5.0)["r < -5"]["bias"] is None
+
+
+def test_a_probe_fits_a_contact_penalty_that_its_inputs_determine():
+    """r = -2 where the first observation coordinate is positive: a learnable 'contact'. The
+    probe fits it on its training data and on unseen data from the same distribution."""
+    def batch(key):
+        obs = jax.random.normal(key, (2, 256, 2, 3))  # (2, N, n agents, O)
+        reward = jnp.where(obs[0, :, 0, 0] > 0, -2.0, 0.0)  # agent 0 sees the cause
+        return Batch(obs=obs, action=jnp.zeros((1, 256, 2, 1)), reward=reward[None],
+                     terminated=jnp.zeros((1, 256)), truncated=jnp.zeros((1, 256)))
+    out = probe_errors(batch(jax.random.key(0)), batch(jax.random.key(1)), width=32,
+                       steps=400, threshold=-1.0)
+    assert abs(out["fit"]["r < -1"]["bias"][0]) < 0.3, out["fit"]
+    assert abs(out["r < -1"]["bias"][0]) < 0.5, out
+    assert out["r < -1"]["mae"][0] < out["r < -1"]["mae"][1], out  # agent 1 cannot see it
