@@ -50,9 +50,11 @@ _CHUNK = 100  # updates per jitted call
 
 
 def as_batch(buffer: replay.ReplayBuffer) -> Batch:
-    """Every stored transition as one horizon-1 window: obs (2, L E, n, O), the rest (1, L E)."""
+    """Every stored transition as one horizon-1 window: obs (2, F E, n, O), the rest (1, F E),
+    for the ``F`` filled rows (the ring fills from row 0, so they are the first F)."""
     d = buffer.data
-    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    filled = int(buffer.filled)
+    flat = lambda x: x[:filled].reshape(-1, *x.shape[2:])  # noqa: E731
     return Batch(obs=jnp.stack([flat(d.obs), flat(d.next_obs)]), action=flat(d.action)[None],
                  reward=flat(d.reward)[None], terminated=flat(d.terminated)[None],
                  truncated=(flat(d.end) * (1.0 - flat(d.terminated)))[None])

@@ -26,6 +26,8 @@ def test_every_stored_transition_is_one_window_with_its_own_next_observation():
     np.testing.assert_array_equal(batch.obs[1, :, 0, 0], 100 + np.arange(8))
     np.testing.assert_array_equal(np.nonzero(np.asarray(batch.terminated[0]))[0], [5])
     np.testing.assert_array_equal(np.nonzero(np.asarray(batch.truncated[0]))[0], [6])
+    half = as_batch(replay.insert(buffer, jax.tree.map(lambda x: x[:2], data)))
+    np.testing.assert_array_equal(half.reward[0], np.arange(4))  # empty rows are left out
 
 
 def test_variants_are_typed_overrides():
