@@ -181,17 +181,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         with open(out, "w") as f:
             json.dump(record, f, indent=1)
 
-    for k in range(seeds):
-        batch = as_batch(at(state.buffer, k))
+    batches = [as_batch(at(state.buffer, k)) for k in range(seeds)]
+    for k, batch in enumerate(batches):
         record["team"].append(reward_errors(trainer.wm, cfg, at(state.agent.params, k), batch,
                                             args.threshold))
         print("team", k, record["team"][-1], flush=True)
         save()
-    if (args.fresh or args.probe) and seeds < 2:
-        parser.error("--fresh and --probe train on seed 0's buffer and test on seed 1's: the "
-                     "run needs two seeds")
     if args.fresh or args.probe:
-        train_batch, test_batch = (as_batch(at(state.buffer, k)) for k in (0, 1))
+        if seeds < 2:
+            parser.error("--fresh and --probe train on seed 0's buffer and test on seed 1's: "
+                         "the run needs two seeds")
+        train_batch, test_batch = batches[0], batches[1]
     for text in args.fresh:
         variant = replace(cfg, **parse_variant(text))
         wm, params, seconds = train_fresh(variant, trainer.spec, at(state.buffer, 0),
