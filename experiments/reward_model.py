@@ -14,13 +14,18 @@ split by ``r_t < --threshold`` (on Gate, the steps with a contact: the collision
   none) trained with the trainer's own update for ``--updates`` updates on seed 0's buffer
   and measured on seed 1's (the record's split keys) and on the buffer they were trained on
   (``fit``), the same data for every variant: can the model fit the reward at these sizes,
-  does the fit carry to another team's data, and what helps?
+  does the fit carry to another team's data, and what helps? A model with several reward
+  heads (``model.num_reward_heads=5``) also reports their spread (``std``, and its
+  correlation with the error, ``std_error_corr``), as the team's rows of such a run do;
 * ``--probe WIDTH ...``: plain MLPs regressing ``r_t`` on each agent's own ``(o_t, a_t)``
   (no latent, no message, mean squared error), fitted and measured on the same buffers as
-  ``--fresh``: what the data lets a model of that width fit, the world model's reference.
+  ``--fresh``: what the data lets a model of that width fit, the world model's reference;
+  with ``--probe-ensemble K``, also K of them per agent, differently initialised: does their
+  disagreement rise where their error does (what a pessimistic planner would need)?
 
     python -m experiments.reward_model RUN_DIR [--threshold -1] [--fresh control ...]
-        [--updates 3000] [--probe 64 256 [--probe-steps 4000]] [--out RUN_DIR/reward_model.json]
+        [--updates 3000] [--probe 64 256 [--probe-steps 4000] [--probe-ensemble 5]]
+        [--out RUN_DIR/reward_model.json]
 """
 
 from __future__ import annotations
@@ -60,28 +65,48 @@ def as_batch(buffer: replay.ReplayBuffer) -> Batch:
                  truncated=(flat(d.end) * (1.0 - flat(d.terminated)))[None])
 
 
+def split_means(values: np.ndarray, r: np.ndarray, threshold: float) -> dict[str, Any]:
+    """Per position, the mean of ``values`` (n, N) over the transitions with ``r`` (N) below
+    ``threshold`` and over the others (``None`` where a side has none)."""
+    return {name: values[:, mask].mean(axis=1).tolist() if mask.any() else None
+            for name, mask in ((f"r < {threshold:g}", r < threshold),
+                               (f"r >= {threshold:g}", r >= threshold))}
+
+
 def split_errors(r_hat: np.ndarray, r: np.ndarray, threshold: float) -> dict[str, dict[str, Any]]:
     """Per position: bias and mean absolute error of ``r_hat`` (n, N) against ``r`` (N) over
     the transitions with ``r < threshold`` and the others (``None`` where a side has none)."""
+    err = r_hat - r
+    bias, mae = split_means(err, r, threshold), split_means(np.abs(err), r, threshold)
     out = {}
-    for name, mask in ((f"r < {threshold:g}", r < threshold),
-                       (f"r >= {threshold:g}", r >= threshold)):
-        row: dict[str, Any] = {"steps": int(mask.sum()), "mean_r": None, "bias": None,
-                               "mae": None}
-        if mask.any():
-            err = r_hat[:, mask] - r[mask]  # (n, steps)
-            row.update(mean_r=float(r[mask].mean()), bias=err.mean(axis=1).tolist(),
-                       mae=np.abs(err).mean(axis=1).tolist())
-        out[name] = row
+    for name in bias:
+        mask = r < threshold if name.startswith("r <") else r >= threshold
+        out[name] = {"steps": int(mask.sum()),
+                     "mean_r": float(r[mask].mean()) if mask.any() else None,
+                     "bias": bias[name], "mae": mae[name]}
     return out
+
+
+def spread_summary(mean: np.ndarray, std: np.ndarray, r: np.ndarray,
+                   threshold: float) -> dict[str, Any]:
+    """An ensemble's mean (n, N) and spread (n, N) against ``r`` (N): :func:`split_errors` of
+    the mean, the spread split the same way (``std``), and per position the correlation over
+    transitions between the spread and the mean's absolute error (``std_error_corr``; a
+    pessimistic planner, ``mean - beta std``, needs it high)."""
+    corr = [float(np.corrcoef(s, np.abs(m - r))[0, 1]) for s, m in zip(std, mean, strict=True)]
+    return {**split_errors(mean, r, threshold), "std": split_means(std, r, threshold),
+            "std_error_corr": corr}
 
 
 def reward_errors(wm: WorldModel, cfg: Config, params: Any, batch: Batch,
                   threshold: float) -> dict[str, dict[str, Any]]:
-    """:func:`split_errors` of the world model's R̂ over the batch's transitions."""
+    """:func:`split_errors` of the world model's R̂ over the batch's transitions (with several
+    reward heads, :func:`spread_summary` of their mixture and spread)."""
     pred = window_predictions(wm, cfg.update, params, batch, jax.random.key(0))
-    return split_errors(np.asarray(pred["reward"][:, 0]), np.asarray(batch.reward[0]),
-                        threshold)
+    r_hat, r = np.asarray(pred["reward"][:, 0]), np.asarray(batch.reward[0])
+    if "reward_spread" in pred:
+        return spread_summary(r_hat, np.asarray(pred["reward_spread"][:, 0]), r, threshold)
+    return split_errors(r_hat, r, threshold)
 
 
 def probe_inputs(batch: Batch) -> jax.Array:
@@ -114,20 +139,44 @@ def train_probe(inputs: jax.Array, reward: jax.Array, width: int, steps: int,
     return lambda inp: net.apply(params, (inp - mean) / std)[:, 0]
 
 
-def probe_errors(train: Batch, test: Batch, width: int, steps: int,
-                 threshold: float) -> dict[str, Any]:
-    """One probe per agent (vmapped), fitted on ``train``: :func:`split_errors` on ``test``
-    (the split keys) and on ``train`` (``fit``)."""
+def fit_probes(train: Batch, test: Batch, width: int, steps: int,
+               members: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``members`` probes per agent, each from its own initialisation and minibatches (vmapped
+    over agents and members), fitted on ``train``; their predictions on ``train`` and on
+    ``test``, (members, n, N) each."""
     def fit_and_predict(x: jax.Array, y: jax.Array, k: jax.Array) -> tuple[jax.Array, ...]:
         predict = train_probe(x, train.reward[0], width, steps, k)
         return predict(x), predict(y)
 
-    keys = jax.random.split(jax.random.key(2), train.obs.shape[2])
-    on_train, on_test = (np.asarray(p) for p in jax.jit(jax.vmap(fit_and_predict))(
-        probe_inputs(train), probe_inputs(test), keys))  # (n, N) each
+    n = train.obs.shape[2]
+    keys = jax.random.split(jax.random.key(2), members * n).reshape(members, n)
+    per_agent = jax.vmap(fit_and_predict)
+    on_train, on_test = jax.jit(jax.vmap(per_agent, in_axes=(None, None, 0)))(
+        probe_inputs(train), probe_inputs(test), keys)
+    return np.asarray(on_train), np.asarray(on_test)
+
+
+def probe_errors(train: Batch, test: Batch, width: int, steps: int,
+                 threshold: float) -> dict[str, Any]:
+    """One probe per agent, fitted on ``train``: :func:`split_errors` on ``test`` (the split
+    keys) and on ``train`` (``fit``)."""
+    on_train, on_test = (p[0] for p in fit_probes(train, test, width, steps))
     return {"width": width, "steps": steps,
             **split_errors(on_test, np.asarray(test.reward[0]), threshold),
             "fit": split_errors(on_train, np.asarray(train.reward[0]), threshold)}
+
+
+def ensemble_errors(train: Batch, test: Batch, width: int, steps: int, members: int,
+                    threshold: float) -> dict[str, Any]:
+    """An ensemble of ``members`` probes per agent: would their disagreement flag the reward
+    model's blind spots? :func:`spread_summary` on ``test`` and on ``train`` (``fit``)."""
+    def summary(pred: np.ndarray, batch: Batch) -> dict[str, Any]:
+        return spread_summary(pred.mean(axis=0), pred.std(axis=0), np.asarray(batch.reward[0]),
+                              threshold)
+
+    on_train, on_test = fit_probes(train, test, width, steps, members)
+    return {"width": width, "steps": steps, "members": members,
+            **summary(on_test, test), "fit": summary(on_train, train)}
 
 
 def parse_variant(text: str) -> dict[str, Any]:
@@ -163,6 +212,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="widths of plain-MLP probes (own observation and action -> r)")
     parser.add_argument("--probe-steps", type=int, default=4000,
                         help="Adam steps of each probe (batches of 512)")
+    parser.add_argument("--probe-ensemble", type=int, default=0, metavar="K",
+                        help="also fit K probes per width and agent and report their "
+                             "disagreement against their error (record key 'ensemble')")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/reward_model.json)")
     args = parser.parse_args(argv)
     cfg = load_config(args.run_dir)
@@ -174,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     record: dict[str, Any] = {"run_dir": args.run_dir, "task": cfg.task,
                               "env_steps": np.asarray(state.env_steps).tolist(),
                               "threshold": args.threshold, "team": [], "fresh": {},
-                              "probe": {}}
+                              "probe": {}, "ensemble": {}}
     out = args.out or os.path.join(args.run_dir, "reward_model.json")
 
     def save() -> None:
@@ -207,6 +259,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                                                    args.probe_steps, args.threshold)
         print("probe", width, record["probe"][str(width)], flush=True)
         save()
+        if args.probe_ensemble:
+            record["ensemble"][str(width)] = ensemble_errors(
+                train_batch, test_batch, width, args.probe_steps, args.probe_ensemble,
+                args.threshold)
+            print("ensemble", width, record["ensemble"][str(width)], flush=True)
+            save()
     print(out)
 
 

@@ -56,7 +56,8 @@ def open_loop_predictions(wm: WorldModel, ucfg, params, batch: Batch, order: jax
                           key: jax.Array) -> dict[str, jax.Array]:
     """Every agent's open-loop predictions along the batch's executed actions, with the
     messages its predecessors would broadcast (``order``), indexed by position in ``order``:
-    ``latent`` ẑ (n, H+1, B, d_z), ``reward`` R̂ (n, H, B) and ``q`` Q(ẑ_0, a_0, e_0) (n, B)."""
+    ``latent`` ẑ (n, H+1, B, d_z), ``reward`` R̂ (n, H, B) and ``q`` Q(ẑ_0, a_0, e_0) (n, B);
+    with several reward heads also ``reward_spread``, their standard deviation (n, H, B)."""
     horizon = batch.action.shape[0]
     # Only the rollout messages are used: one-step policy times keep every index in range.
     ucfg = dataclasses.replace(ucfg, horizon=horizon, n_step=1, comm_drop_prob=0.0)
@@ -69,8 +70,12 @@ def open_loop_predictions(wm: WorldModel, ucfg, params, batch: Batch, order: jax
                                           jnp.broadcast_to(visible, msgs.rollout.mask.shape)))
         act = batch.action[:, :, agent]
         zs = rollout(wm, p, batch.obs[0, :, agent], act, e)  # (H+1, B, d)
-        return {"latent": zs, "reward": wm.to_scalar(wm.reward(p, zs[:-1], act, e)),
-                "q": wm.q_value(p["critic"], zs[0], act[0], e[0], key)}
+        out = {"latent": zs, "reward": wm.to_scalar(wm.reward(p, zs[:-1], act, e)),
+               "q": wm.q_value(p["critic"], zs[0], act[0], e[0], key)}
+        if wm.cfg.num_reward_heads > 1:
+            heads = wm.to_scalar(wm.reward_heads(p, zs[:-1], act, e))
+            out["reward_spread"] = jnp.std(heads, axis=0)
+        return out
 
     return jax.vmap(agent_predictions)(order)  # row k: the agent at position k
 

@@ -543,7 +543,8 @@ def _model_loss(wm: WorldModel, ucfg: UpdateConfig, mp: Params, obs0: jax.Array,
     zs = rollout(wm, mp, obs0, actions, e_roll)  # (H+1, B, d)
     z = zs[:-1]
     cons = losses.consistency_loss(zs[1:], z_target, ucfg.rho, live)
-    rew = losses.reward_loss(wm, wm.reward(mp, z, actions, e_roll), reward, ucfg.rho, live)
+    rew = losses.reward_loss(wm, wm.reward_heads(mp, z, actions, e_roll), reward, ucfg.rho,
+                             live)
     val = losses.value_loss(wm, wm.Q(mp["critic"], z, actions, e_roll, dropout_key), td,
                             ucfg.rho, live)
     total = (ucfg.consistency_coef * cons + ucfg.reward_coef * rew + ucfg.value_coef * val)

@@ -65,6 +65,10 @@ class WorldModelConfig:
     """Group size of SimNorm on latents; latent_dim must be a multiple of it."""
     num_q: int = 5
     """Critic ensemble heads per agent; TD targets use the min of 2 random heads."""
+    num_reward_heads: int = 1
+    """Independently initialised reward heads per agent, each trained on the same targets;
+    the model's reward is their mixture, and more than one lets the planner penalise their
+    disagreement (PlannerConfig.reward_pessimism). 1 is the paper's model."""
     num_bins: int = 101
     """Bins of the two-hot discrete regression of reward and Q (in symlog space)."""
     two_hot_space: TwoHotSpace = "symlog"
@@ -88,7 +92,8 @@ class WorldModelConfig:
     'cen': every agent's current (z, a) (centralised baseline)."""
 
     def __post_init__(self) -> None:
-        _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q")
+        _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
+                  "num_reward_heads")
         if self.latent_dim % self.simnorm_dim:
             raise ValueError(
                 f"WorldModelConfig.latent_dim ({self.latent_dim}) must be a multiple of "
@@ -196,11 +201,16 @@ class PlannerConfig:
     critic heads plus kappa times half their disagreement (1: the larger head), an optimism
     bonus where the heads have not yet agreed; evaluation always uses kappa = 0. 0 is the
     paper's planner (docs/RESULTS.md: an exploration arm for Gate's value trap)."""
+    reward_pessimism: float = 0.0
+    """beta >= 0: every predicted step scores the reward heads' mixture minus beta times the
+    heads' standard deviation, so plans avoid where the reward model has no data to agree on
+    (needs WorldModelConfig.num_reward_heads > 1); in training and evaluation alike. 0 is
+    the paper's planner (docs/RESULTS.md: an arm for Gate-4's unseen wall contacts)."""
 
     def __post_init__(self) -> None:
         _positive(self, "horizon", "iterations", "num_samples", "num_elites", "temperature",
                   "min_std", "max_std")
-        _non_negative(self, "num_pi_trajs", "value_optimism")
+        _non_negative(self, "num_pi_trajs", "value_optimism", "reward_pessimism")
         if self.num_elites > self.num_samples + self.num_pi_trajs:
             raise ValueError(
                 f"PlannerConfig.num_elites ({self.num_elites}) must be <= num_samples + "
@@ -287,6 +297,10 @@ class Config:
         if not self.task:
             raise ValueError("Config.task must name a task")
         env_overrides(self)  # validates the NAME=VALUE syntax early
+        if self.planner.reward_pessimism > 0 and self.model.num_reward_heads < 2:
+            raise ValueError(
+                f"PlannerConfig.reward_pessimism ({self.planner.reward_pessimism}) needs "
+                f"WorldModelConfig.num_reward_heads >= 2, got {self.model.num_reward_heads}")
 
     def with_(self, **overrides: Any) -> Config:
         """A copy with (dotted) fields replaced; see :func:`replace`."""

@@ -70,12 +70,15 @@ def consistency_loss(z_pred: jax.Array, z_target: jax.Array, rho: float,
 
 def reward_loss(wm: WorldModel, logits: jax.Array, reward: jax.Array, rho: float,
                 mask: jax.Array | None = None) -> jax.Array:
-    """Reward soft cross-entropy ``sum_t rho^t SoftCE(R̂_t, r_t) / H`` (Eq. 3, reward term).
+    """Reward soft cross-entropy ``sum_t rho^t mean_k SoftCE(R̂^k_t, r_t) / H`` (Eq. 3,
+    reward term; every head ``k`` fits the same targets, as the critic's do).
 
-    logits: (H, B, K) reward logits at the rollout latents; reward: (H, B) team rewards;
-    mask: (H, B) live steps or None. Returns a scalar.
+    logits: (R, H, B, K) every reward head's logits at the rollout latents
+    (``WorldModel.reward_heads``); reward: (H, B) team rewards; mask: (H, B) live steps or
+    None. Returns a scalar.
     """
-    return _discounted_mean(wm.soft_ce(logits, reward), rho, mask)
+    ce = wm.soft_ce(logits, reward[None])  # (R, H, B)
+    return _discounted_mean(jnp.mean(ce, axis=0), rho, mask)
 
 
 def value_loss(wm: WorldModel, q_logits: jax.Array, td_target: jax.Array,

@@ -51,6 +51,13 @@ def two_hot_inv(logits: jax.Array, num_bins: int, vmin: float, vmax: float) -> j
     return symexp(jnp.sum(probs * bin_centers(num_bins, vmin, vmax), axis=-1))
 
 
+def log_mean_probs(logits: jax.Array, axis: int = 0) -> jax.Array:
+    """Logits of the equal mixture of the categoricals ``softmax(logits)`` along ``axis``:
+    ``log mean_k softmax(logits_k)``, the axis removed."""
+    log_p = jax.nn.log_softmax(logits, axis=-1)
+    return jax.nn.logsumexp(log_p, axis=axis) - jnp.log(logits.shape[axis])
+
+
 def two_hot_linear(x: jax.Array, num_bins: int, vmin: float, vmax: float) -> jax.Array:
     """Two-hot encoding of ``x`` itself over the support's values ``symexp(bin_centers)``:
     ``(...,) -> (..., num_bins)``.

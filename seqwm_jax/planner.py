@@ -197,9 +197,10 @@ def _two_heads(key: jax.Array, num_q: int) -> jax.Array:
 
 
 def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
-                   key: jax.Array) -> _AgentModel:
+                   key: jax.Array, pessimism: float = 0.0) -> _AgentModel:
     """Through the public WorldModel methods with the full message input (any compatible
-    object; also the reference the folded model is tested against). ``e``: (H+1, msg).
+    object; also the reference the folded model is tested against). ``e``: (H+1, msg);
+    ``pessimism``: as ``PlannerConfig.reward_pessimism`` (``WorldModel.reward_value``).
 
     With a ``Q`` method (all heads) ``q`` returns the planner's two heads (:func:`_two_heads`),
     the same as the folded model; otherwise ``q_value(key)`` twice.
@@ -207,7 +208,9 @@ def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
     z0 = wm.encode(p, obs)
 
     def step(e_h, z, a):
-        return wm.next(p, z, a, e_h), wm.to_scalar(wm.reward(p, z, a, e_h))
+        if pessimism == 0.0:  # the paper's objective, for any object with a reward head
+            return wm.next(p, z, a, e_h), wm.to_scalar(wm.reward(p, z, a, e_h))
+        return wm.next(p, z, a, e_h), wm.reward_value(p, z, a, e_h, pessimism)
 
     def pi(e_h, z, k):
         a, info = wm.pi(p, z, e_h, k)
@@ -244,14 +247,15 @@ def _replace_first_dense(tree: Params, path: tuple[str, ...], kernel: jax.Array,
 
 
 def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
-                  key: jax.Array) -> _AgentModel:
+                  key: jax.Array, pessimism: float = 0.0) -> _AgentModel:
     """WorldModel with the sample-independent inputs folded into first-layer biases.
 
     Every module's first layer is ``x W + b`` with ``x = [z, a, e]`` (actor: ``[z, e]``), so
     ``[z, a] W_za + (e W_e + b)``: ``e_h W_e`` is computed once per horizon step instead of
     once per sample and iteration (the message is ``n (d_z + A + 1)`` wide, the largest part of
     the input). At ``h = 0`` ``z_0`` is shared too and folds likewise. Exactly the same
-    function as :func:`_generic_model`, up to float rounding (tested).
+    function as :func:`_generic_model`, up to float rounding (tested). An ensemble of reward
+    heads (``num_reward_heads > 1``) is not folded: it reads the full message.
     """
     d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
     z0 = wm.encode(p, obs)
@@ -262,34 +266,27 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
 
     # dynamics / reward: rows [z | a | e]; ctx holds e_h W_e + b for h = 0..H.
     dyn_path, dyn_k, dyn_b = split("dynamics")
-    rew_path, rew_k, rew_b = split("reward")
     act_path, act_k, act_b = split("actor")
     ctx = {
         "dynamics": e @ dyn_k[d_z + a_dim:] + dyn_b,   # (H+1, mlp)
-        "reward": e @ rew_k[d_z + a_dim:] + rew_b,     # (H+1, mlp)
         "actor": e @ act_k[d_z:] + act_b,              # (H+1, mlp)
     }
 
     def dyn_params(bias, kernel):
         return {**p, "dynamics": _replace_first_dense(p["dynamics"], dyn_path, kernel, bias)}
 
-    def rew_params(bias, kernel):
-        return {**p, "reward": _replace_first_dense(p["reward"], rew_path, kernel, bias)}
+    reward_at, first_reward = _folded_reward(wm, p, z0, e, ctx, pessimism)
 
     def step(c, z, a):
         pd = dyn_params(c["dynamics"], dyn_k[: d_z + a_dim])
-        pr = rew_params(c["reward"], rew_k[: d_z + a_dim])
-        return wm.next(pd, z, a, _EMPTY), wm.to_scalar(wm.reward(pr, z, a, _EMPTY))
+        return wm.next(pd, z, a, _EMPTY), reward_at(c, z, a)
 
     # h = 0: z_0 is the same for every sample, so only a (N, A) meets a per-sample matmul.
     dyn_b0 = ctx["dynamics"][0] + z0 @ dyn_k[:d_z]
-    rew_b0 = ctx["reward"][0] + z0 @ rew_k[:d_z]
 
     def first_step(a):
         pd = dyn_params(dyn_b0, dyn_k[d_z: d_z + a_dim])
-        pr = rew_params(rew_b0, rew_k[d_z: d_z + a_dim])
-        return (wm.next(pd, _EMPTY, a, _EMPTY),
-                wm.to_scalar(wm.reward(pr, _EMPTY, a, _EMPTY)))
+        return wm.next(pd, _EMPTY, a, _EMPTY), first_reward(a)
 
     def pi(c, z, k):
         pa = {**p, "actor": _replace_first_dense(p["actor"], act_path, act_k[:d_z], c["actor"])}
@@ -311,11 +308,34 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     return _AgentModel(z0, ctx, first_step, step, pi, q)
 
 
+def _folded_reward(wm: WorldModel, p: Params, z0: jax.Array, e: jax.Array, ctx: dict,
+                   pessimism: float) -> tuple[Any, Any]:
+    """The folded model's reward at step h, ``(ctx_h, z, a) -> (N,)``, and at h = 0,
+    ``a -> (N,)``; adds what it needs to ``ctx`` (a single head folds as the dynamics do, an
+    ensemble of heads reads the message ``e``)."""
+    d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
+    if wm.cfg.num_reward_heads > 1:
+        ctx["message"] = e
+        return (lambda c, z, a: wm.reward_value(p, z, a, c["message"], pessimism),
+                lambda a: wm.reward_value(p, z0, a, e[0], pessimism))
+    path, d = _first_dense(p["reward"])
+    kernel = d["kernel"]
+    ctx["reward"] = e @ kernel[d_z + a_dim:] + d["bias"]  # (H+1, mlp)
+    bias0 = ctx["reward"][0] + z0 @ kernel[:d_z]
+
+    def read(bias, rows, z, a):
+        pr = {**p, "reward": _replace_first_dense(p["reward"], path, kernel[rows], bias)}
+        return wm.to_scalar(wm.reward(pr, z, a, _EMPTY))
+
+    return (lambda c, z, a: read(c["reward"], slice(0, d_z + a_dim), z, a),
+            lambda a: read(bias0, slice(d_z, d_z + a_dim), _EMPTY, a))
+
+
 def _agent_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
-                 key: jax.Array) -> _AgentModel:
+                 key: jax.Array, pessimism: float = 0.0) -> _AgentModel:
     if isinstance(wm, WorldModel):
-        return _folded_model(wm, p, obs, e, key)
-    return _generic_model(wm, p, obs, e, key)
+        return _folded_model(wm, p, obs, e, key, pessimism)
+    return _generic_model(wm, p, obs, e, key, pessimism)
 
 
 # --------------------------------------------------------------------------- one agent
@@ -360,17 +380,19 @@ def _sequence_values(model: _AgentModel, actions: jax.Array, discount: jax.Array
 
 
 def sequence_values(wm: Any, p: Params, obs: jax.Array, msg: Message, actions: jax.Array,
-                    discount: Any, key: jax.Array, optimism: float = 0.0) -> jax.Array:
+                    discount: Any, key: jax.Array, optimism: float = 0.0,
+                    pessimism: float = 0.0) -> jax.Array:
     """What MPPI maximises (Eq. 6) for one agent's candidate plans ``actions (N, H, A)``:
     ``-> (N,)``, given its parameters ``p`` (no agent axis), observation ``obs (O,)`` and
     message trajectory ``msg`` (latent (H+1, n, d_z), action (H+1, n, A), mask (H+1, n);
     ``message.empty(n, d_z, A, (H + 1,))`` for the first agent in sequential order);
-    ``optimism``: as ``PlannerConfig.value_optimism`` (:func:`optimistic_value`).
+    ``optimism``: as ``PlannerConfig.value_optimism`` (:func:`optimistic_value`);
+    ``pessimism``: as ``PlannerConfig.reward_pessimism``.
 
     For diagnosis: score plans the planner did not choose (``experiments/probe_actions.py``).
     """
     k_model, k_value = jax.random.split(key)
-    model = _agent_model(wm, p, obs, as_input(msg), k_model)
+    model = _agent_model(wm, p, obs, as_input(msg), k_model, pessimism)
     return _sequence_values(model, actions, discount, k_value, optimism)
 
 
@@ -438,7 +460,7 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
     """
     horizon, a_dim = prev_mean.shape
     k_model, k_actor, k_iter, k_exec, k_bcast = jax.random.split(key, 5)
-    model = _agent_model(wm, p, obs, as_input(msg), k_model)
+    model = _agent_model(wm, p, obs, as_input(msg), k_model, cfg.reward_pessimism)
     optimism = cfg.value_optimism if train else 0.0  # evaluation plans greedily
 
     if cfg.num_pi_trajs > 0:

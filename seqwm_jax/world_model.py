@@ -66,8 +66,10 @@ class WorldModel:
                    simnorm_dim=self.cfg.simnorm_dim)
 
     @property
-    def _reward(self) -> MLP:
-        return MLP(self._hidden(), self.cfg.num_bins, zero_out=True)
+    def _reward(self) -> MLP | Ensemble:
+        if self.cfg.num_reward_heads == 1:  # the paper's single head (and its param tree)
+            return MLP(self._hidden(), self.cfg.num_bins, zero_out=True)
+        return Ensemble(self.cfg.num_reward_heads, self._hidden(), self.cfg.num_bins)
 
     @property
     def _critic(self) -> Ensemble:
@@ -111,9 +113,30 @@ class WorldModel:
         """ẑ' = D(z, a, e): ``(..., d_z), (..., A), (..., M) -> (..., d_z)``."""
         return self._dynamics.apply({"params": p["dynamics"]}, concat(z, a, e))
 
+    def reward_heads(self, p: Params, z: jax.Array, a: jax.Array, e: jax.Array) -> jax.Array:
+        """Every reward head's logits R^k(z, a, e): ``-> (num_reward_heads, ..., num_bins)``
+        (each head trained on the same targets, :func:`seqwm_jax.losses.reward_loss`)."""
+        logits = self._reward.apply({"params": p["reward"]}, concat(z, a, e))
+        return logits[None] if self.cfg.num_reward_heads == 1 else logits
+
     def reward(self, p: Params, z: jax.Array, a: jax.Array, e: jax.Array) -> jax.Array:
-        """Reward logits R(z, a, e): ``-> (..., num_bins)``; see :meth:`to_scalar`."""
-        return self._reward.apply({"params": p["reward"]}, concat(z, a, e))
+        """Reward logits R(z, a, e): ``-> (..., num_bins)``; see :meth:`to_scalar`. With
+        several heads, the log of their mean distribution (its expected bin is the mean of
+        theirs)."""
+        heads = self.reward_heads(p, z, a, e)
+        if self.cfg.num_reward_heads == 1:
+            return heads[0]
+        return math.log_mean_probs(heads, axis=0)
+
+    def reward_value(self, p: Params, z: jax.Array, a: jax.Array, e: jax.Array,
+                     pessimism: float = 0.0) -> jax.Array:
+        """Scalar reward the planner scores: the mixture's :meth:`to_scalar` minus
+        ``pessimism`` times the heads' standard deviation of theirs, ``-> (...,)``."""
+        if pessimism == 0.0:
+            return self.to_scalar(self.reward(p, z, a, e))
+        heads = self.reward_heads(p, z, a, e)
+        mixture = self.to_scalar(math.log_mean_probs(heads, axis=0))
+        return mixture - pessimism * jnp.std(self.to_scalar(heads), axis=0)
 
     def Q(self, critic: Params, z: jax.Array, a: jax.Array, e: jax.Array,
           dropout_key: jax.Array | None = None) -> jax.Array:  # noqa: N802

@@ -16,6 +16,9 @@ from seqwm_jax.config import Config, TrainConfig, env_overrides, preset
     ({"planner.num_elites": 10_000}, "PlannerConfig.num_elites"),
     ({"model.message_mode": "broadcast"}, "message_mode"),
     ({"model.two_hot_space": "linear"}, "WorldModelConfig.two_hot_space"),
+    ({"model.num_reward_heads": 0}, "WorldModelConfig.num_reward_heads"),
+    ({"planner.reward_pessimism": -1.0}, "PlannerConfig.reward_pessimism"),
+    ({"planner.reward_pessimism": 1.0}, "WorldModelConfig.num_reward_heads"),  # needs 2+ heads
 ])
 def test_bad_option_names_the_field(override, named):
     with pytest.raises(ValueError, match=named.replace(".", r"\.")):

@@ -98,7 +98,7 @@ CFG = PlannerConfig(horizon=H, iterations=5, num_samples=64, num_pi_trajs=4, num
                     kl_threshold=1.0, exec_drop_prob=0.3)
 
 
-def make_team():
+def make_team(wm=WM):
     """Random team params (numpy, no compile), with non-zero reward/critic heads (WorldModel
     starts them at zero, which would make every value equal)."""
     rng = np.random.default_rng(0)
@@ -111,7 +111,7 @@ def make_team():
             return jnp.asarray(1.0 + 0.1 * rng.normal(size=s.shape), jnp.float32)
         return jnp.asarray(0.1 * rng.normal(size=s.shape), jnp.float32)
 
-    shapes = jax.eval_shape(WM.init_team, jax.random.key(0))
+    shapes = jax.eval_shape(wm.init_team, jax.random.key(0))
     return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
@@ -282,8 +282,14 @@ def test_vmap_over_teams_matches_single_calls_with_kl_freeze(team):
             np.testing.assert_allclose(got, want[t], atol=2e-4, rtol=1e-4)
 
 
-def test_folded_fast_path_equals_public_methods(team):
-    """The shared-input folding computes the same functions as WorldModel's methods."""
+ENSEMBLE_WM = WorldModel(dataclasses.replace(WM.cfg, num_reward_heads=3), WM.spec)
+
+
+@pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5)],
+                         ids=["one_reward_head", "pessimistic_reward_heads"])
+def test_folded_fast_path_equals_public_methods(wm, pessimism):
+    """The shared-input folding computes the same functions as WorldModel's methods, with
+    the paper's single reward head and with a pessimistic ensemble of heads."""
     from seqwm_jax.planner import (
         _actor_rollouts,
         _broadcast,
@@ -292,8 +298,8 @@ def test_folded_fast_path_equals_public_methods(team):
         _sequence_values,
     )
 
-    d_m = WM.msg_size
-    p = jax.tree.map(lambda x: x[1], team)
+    d_m = wm.msg_size
+    p = jax.tree.map(lambda x: x[1], make_team(wm))
     obs = jax.random.normal(jax.random.key(8), (6,))
     e = jax.random.uniform(jax.random.key(9), (H + 1, d_m))
     acts = jax.random.uniform(jax.random.key(10), (16, H, A), minval=-1, maxval=1)
@@ -303,7 +309,7 @@ def test_folded_fast_path_equals_public_methods(team):
     def run(p, obs, e, acts):
         out = []
         for make in (_folded_model, _generic_model):
-            m = make(WM, p, obs, e, k)
+            m = make(wm, p, obs, e, k, pessimism)
             out.append((_sequence_values(m, acts, 0.9, k), _actor_rollouts(m, 4, H, k),
                         _broadcast(m, acts[0], k)))
         return out
@@ -312,6 +318,10 @@ def test_folded_fast_path_equals_public_methods(team):
     assert float(jnp.std(fast[0])) > 1e-3                   # the values are not degenerate
     for f, s in zip(jax.tree.leaves(fast), jax.tree.leaves(slow), strict=True):
         np.testing.assert_allclose(f, s, atol=1e-4, rtol=1e-4)
+    if pessimism:  # and the penalty is there: the pessimistic values lie below the mixture's
+        plain = jax.jit(lambda p: _sequence_values(_generic_model(wm, p, obs, e, k), acts,
+                                                   0.9, k))(p)
+        assert float(jnp.min(plain - fast[0])) > 1e-3
 
 
 def test_traces_once():

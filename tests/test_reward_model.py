@@ -6,7 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.reward_model import as_batch, parse_variant, probe_errors, split_errors
+from experiments.reward_model import (
+    as_batch,
+    ensemble_errors,
+    parse_variant,
+    probe_errors,
+    split_errors,
+)
 from seqwm_jax import replay
 from seqwm_jax.types import Batch
 
@@ -48,16 +54,32 @@ def test_split_errors_separate_the_steps_below_the_threshold():
     assert split_errors(r_hat, r, threshold=-5.0)["r < -5"]["bias"] is None
 
 
+def contact_batch(key, shift=0.0):
+    """r = -2 where the first observation coordinate is positive: a learnable 'contact' that
+    agent 0 sees; ``shift`` moves the other coordinates off the unit Gaussian."""
+    obs = jax.random.normal(key, (2, 256, 2, 3)) + shift * jnp.array([0.0, 1.0, 1.0])
+    reward = jnp.where(obs[0, :, 0, 0] > 0, -2.0, 0.0)
+    return Batch(obs=obs, action=jnp.zeros((1, 256, 2, 1)), reward=reward[None],
+                 terminated=jnp.zeros((1, 256)), truncated=jnp.zeros((1, 256)))
+
+
 def test_a_probe_fits_a_contact_penalty_that_its_inputs_determine():
-    """r = -2 where the first observation coordinate is positive: a learnable 'contact'. The
-    probe fits it on its training data and on unseen data from the same distribution."""
-    def batch(key):
-        obs = jax.random.normal(key, (2, 256, 2, 3))  # (2, N, n agents, O)
-        reward = jnp.where(obs[0, :, 0, 0] > 0, -2.0, 0.0)  # agent 0 sees the cause
-        return Batch(obs=obs, action=jnp.zeros((1, 256, 2, 1)), reward=reward[None],
-                     terminated=jnp.zeros((1, 256)), truncated=jnp.zeros((1, 256)))
+    """The probe fits it on its training data and on unseen data from the same distribution."""
+    batch = contact_batch
     out = probe_errors(batch(jax.random.key(0)), batch(jax.random.key(1)), width=32,
                        steps=400, threshold=-1.0)
     assert abs(out["fit"]["r < -1"]["bias"][0]) < 0.3, out["fit"]
     assert abs(out["r < -1"]["bias"][0]) < 0.5, out
     assert out["r < -1"]["mae"][0] < out["r < -1"]["mae"][1], out  # agent 1 cannot see it
+
+
+def test_probe_ensemble_disagrees_more_off_its_training_distribution():
+    """Members agree where they were fitted and drift apart on observations moved 6 standard
+    deviations away. (Scaling the observations instead would not do: the first LayerNorm
+    divides the scale out.)"""
+    out = ensemble_errors(contact_batch(jax.random.key(0)), contact_batch(jax.random.key(1), 6.0),
+                          width=32, steps=400, members=4, threshold=-1.0)
+    fit_std = np.mean([v[0] for v in out["fit"]["std"].values()])
+    test_std = np.mean([v[0] for v in out["std"].values()])
+    assert test_std > 2 * fit_std, (fit_std, test_std)
+    assert len(out["std_error_corr"]) == 2 and out["members"] == 4

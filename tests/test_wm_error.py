@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.wm_error import prediction_errors
+from experiments.wm_error import open_loop_predictions, prediction_errors
 from seqwm_jax.agent import make_agent
 from seqwm_jax.config import preset
 from seqwm_jax.types import Batch
@@ -40,3 +40,17 @@ def test_the_second_agent_sees_the_first_agents_actions_only_through_seq(mode):
     assert not np.allclose(base["dynamics"][0], moved["dynamics"][0])
     second_changed = not np.allclose(base["dynamics"][1], moved["dynamics"][1], atol=0, rtol=0)
     assert second_changed == (mode == "seq"), (mode, base["dynamics"][1], moved["dynamics"][1])
+
+
+def test_several_reward_heads_report_their_spread():
+    cfg = preset("smoke").with_(**{"model.num_reward_heads": 3})
+    wm, agent = make_agent(cfg, SPEC, jax.random.key(0))
+    rng = np.random.default_rng(0)  # the heads start at zero: make them differ
+    params = {**agent.params, "reward": jax.tree.map(
+        lambda x: x + 0.3 * rng.standard_normal(x.shape).astype(np.float32),
+        agent.params["reward"])}
+    key = jax.random.key(1)
+    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1))(
+        wm, cfg.update, params, _batch(key), jnp.arange(2), key)
+    assert pred["reward_spread"].shape == pred["reward"].shape == (2, H, B)
+    assert float(pred["reward_spread"].min()) > 0.0

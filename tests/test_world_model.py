@@ -18,6 +18,7 @@ from conftest import FAST_COMPILE
 from seqwm_jax import agent as A
 from seqwm_jax import math, message
 from seqwm_jax.config import UpdateConfig, WorldModelConfig
+from seqwm_jax.losses import reward_loss
 from seqwm_jax.types import Batch
 from seqwm_jax.world_model import EnvSpec, WorldModel, agent_params
 
@@ -271,3 +272,35 @@ def test_the_two_hot_space_reads_its_own_encoding(space):
     np.testing.assert_allclose(jax.jit(wm.to_scalar)(logits), y, rtol=1e-4)
     entropy = -jnp.sum(jnp.where(target > 0, target * jnp.log(target), 0.0), axis=-1)
     np.testing.assert_allclose(jax.jit(wm.soft_ce)(logits, y), entropy, atol=1e-5)
+
+
+def test_reward_heads_mix_into_the_reward_and_their_spread_is_the_pessimism():
+    """Several reward heads: ``reward`` is their mixture (its expected bin is the mean of
+    theirs), ``reward_value`` subtracts beta times their spread, and the reward loss trains
+    each head on the same targets."""
+    cfg = WorldModelConfig(latent_dim=16, mlp_dim=32, num_q=2, num_bins=21, num_reward_heads=3)
+    wm = WorldModel(cfg, SPEC)
+    p = jax.jit(wm.init)(jax.random.key(0))
+    rng = np.random.default_rng(0)  # heads start at zero (TD-MPC2): make them differ
+    p["reward"] = jax.tree.map(lambda x: jnp.asarray(x + 0.3 * rng.standard_normal(x.shape),
+                                                     jnp.float32), p["reward"])
+    z = jax.nn.softmax(jax.random.normal(jax.random.key(1), (4, 6, 16)))
+    a, e = jnp.zeros((4, 6, 2)), jnp.zeros((4, 6, wm.msg_size))
+    target = jnp.linspace(-2.0, 1.0, 24).reshape(4, 6)
+
+    @jax.jit
+    def evaluate(p):
+        heads = wm.reward_heads(p, z, a, e)
+        loss = reward_loss(wm, heads, target, 1.0)
+        return (heads, wm.reward(p, z, a, e), wm.reward_value(p, z, a, e),
+                wm.reward_value(p, z, a, e, pessimism=2.0), loss)
+
+    heads, mixture, mean_value, pessimistic, loss = evaluate(p)
+    assert heads.shape == (3, 4, 6, 21) and mixture.shape == (4, 6, 21)
+    centre = lambda logits: jnp.sum(jax.nn.softmax(logits) * math.bin_centers(21, -10, 10), -1)  # noqa: E731
+    np.testing.assert_allclose(centre(mixture), centre(heads).mean(0), atol=1e-5)
+    spread = np.std(np.asarray(wm.to_scalar(heads)), axis=0)
+    assert spread.min() > 1e-3
+    np.testing.assert_allclose(pessimistic, mean_value - 2.0 * spread, rtol=1e-5)
+    per_head = [float(jnp.mean(wm.soft_ce(h, target))) for h in heads]
+    np.testing.assert_allclose(loss, np.mean(per_head), rtol=1e-5)
