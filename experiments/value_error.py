@@ -93,8 +93,8 @@ def play(trainer: Trainer, params: Any, key: jax.Array, episodes: int) -> dict[s
 def step_predictions(wm: WorldModel, ucfg: UpdateConfig, params: Any,
                      steps: dict[str, jax.Array], key: jax.Array) -> dict[str, jax.Array]:
     """Every agent's Q and reward prediction R̂ at every executed step, each (n, E, T) by
-    position in the index order: one horizon-1 window per step, its messages built as the
-    update builds them."""
+    position in the index order (with several reward heads also their spread): one
+    horizon-1 window per step, its messages built as the update builds them."""
     e, t = steps["reward"].shape
     flat = lambda x: x.reshape(e * t, *x.shape[2:])  # noqa: E731
     batch = Batch(obs=jnp.stack([flat(steps["obs"][:, :-1]), flat(steps["obs"][:, 1:])]),
@@ -102,7 +102,9 @@ def step_predictions(wm: WorldModel, ucfg: UpdateConfig, params: Any,
                   terminated=flat(steps["terminated"])[None],
                   truncated=flat(steps["truncated"])[None])
     pred = window_predictions(wm, ucfg, params, batch, key)
-    return {"q": pred["q"].reshape(-1, e, t), "reward": pred["reward"][:, 0].reshape(-1, e, t)}
+    return {"q": pred["q"].reshape(-1, e, t),
+            **{name: pred[name][:, 0].reshape(-1, e, t)
+               for name in ("reward", "reward_spread") if name in pred}}
 
 
 def window_predictions(wm: WorldModel, ucfg: UpdateConfig, params: Any, batch: Batch,
@@ -123,12 +125,17 @@ def calibration(q: np.ndarray, g: np.ndarray, keep: np.ndarray) -> dict[str, flo
             "bias": float((q - g).mean()), "mae": float(np.abs(q - g).mean()), "corr": corr}
 
 
-def reward_error(r_hat: np.ndarray, r: np.ndarray, keep: np.ndarray) -> dict[str, float]:
+def reward_error(r_hat: np.ndarray, r: np.ndarray, keep: np.ndarray,
+                 spread: np.ndarray | None = None) -> dict[str, float]:
     """The reward model against the rewards over the ``keep`` steps: its bias and mean
-    absolute error, beside the mean absolute reward that sets their scale."""
-    r_hat, r = r_hat[keep], r[keep]
-    return {"reward_bias": float((r_hat - r).mean()), "reward_mae": float(np.abs(r_hat - r).mean()),
-            "mean_abs_r": float(np.abs(r).mean())}
+    absolute error, beside the mean absolute reward that sets their scale (and the reward
+    heads' mean ``spread``, where there are several)."""
+    out = {"reward_bias": float((r_hat[keep] - r[keep]).mean()),
+           "reward_mae": float(np.abs(r_hat[keep] - r[keep]).mean()),
+           "mean_abs_r": float(np.abs(r[keep]).mean())}
+    if spread is not None:
+        out["reward_spread"] = float(spread[keep].mean())
+    return out
 
 
 def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
@@ -155,6 +162,7 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
         wm = dataclasses.replace(wm, cfg=dataclasses.replace(wm.cfg, two_hot_space=read_space))
     pred = step_predictions(wm, trainer.cfg.update, params, steps, k_q)
     q, r_hat = np.asarray(pred["q"]), np.asarray(pred["reward"])
+    spread = np.asarray(pred["reward_spread"]) if "reward_spread" in pred else None
     r = np.asarray(steps["reward"])
     g, alive = np.asarray(g), np.asarray(steps["alive"]) > 0
     exact = alive & (np.asarray(tail) <= max_tail)
@@ -165,15 +173,15 @@ def measure(trainer: Trainer, params: Any, key: jax.Array, episodes: int,
         splits.update({f"{split_term} != 0": on, f"{split_term} = 0": ~on})
     return {"success": float(succeeded.mean()), "gamma": trainer.discount,
             "alive_steps": int(alive.sum()), "exact_steps": int(exact.sum()),
-            "rows": calibration_rows(q, r_hat, r, g, exact, succeeded, splits)}
+            "rows": calibration_rows(q, r_hat, r, g, exact, succeeded, splits, spread)}
 
 
 def calibration_rows(q: np.ndarray, r_hat: np.ndarray, r: np.ndarray, g: np.ndarray,
-                     exact: np.ndarray, succeeded: np.ndarray,
-                     splits: dict[str, np.ndarray]) -> list[dict[str, Any]]:
-    """One row per position in the order (``q``, ``r_hat``: (n, E, T)), step subset of
-    ``splits`` (name -> (E, T) bool) and episode outcome (``succeeded``: (E, 1)), over the
-    ``exact`` steps (known return); empty subsets are left out."""
+                     exact: np.ndarray, succeeded: np.ndarray, splits: dict[str, np.ndarray],
+                     spread: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """One row per position in the order (``q``, ``r_hat``, ``spread``: (n, E, T)), step
+    subset of ``splits`` (name -> (E, T) bool) and episode outcome (``succeeded``: (E, 1)),
+    over the ``exact`` steps (known return); empty subsets are left out."""
     rows = []
     for pos in range(q.shape[0]):
         for term, where in splits.items():
@@ -183,7 +191,8 @@ def calibration_rows(q: np.ndarray, r_hat: np.ndarray, r: np.ndarray, g: np.ndar
                 if mask.any():
                     rows.append({"position": pos, "episodes": outcome, "term": term,
                                  **calibration(q[pos], g, mask),
-                                 **reward_error(r_hat[pos], r, mask)})
+                                 **reward_error(r_hat[pos], r, mask,
+                                                None if spread is None else spread[pos])})
     return rows
 
 

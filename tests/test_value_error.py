@@ -4,6 +4,7 @@ values at every executed step."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from experiments.value_error import (
     calibration,
@@ -69,6 +70,9 @@ def test_reward_error_is_against_the_kept_rewards():
     row = reward_error(np.array([1.0, 0.0, 5.0]), np.array([0.0, -2.0, 0.0]),
                        np.array([True, True, False]))
     assert row == {"reward_bias": 1.5, "reward_mae": 1.5, "mean_abs_r": 1.0}
+    spread = reward_error(np.zeros(3), np.zeros(3), np.array([True, True, False]),
+                          spread=np.array([0.2, 0.4, 9.0]))["reward_spread"]
+    assert spread == pytest.approx(0.3)
 
 
 def test_step_predictions_are_those_of_each_step_alone():
