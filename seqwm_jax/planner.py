@@ -254,8 +254,7 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     ``[z, a] W_za + (e W_e + b)``: ``e_h W_e`` is computed once per horizon step instead of
     once per sample and iteration (the message is ``n (d_z + A + 1)`` wide, the largest part of
     the input). At ``h = 0`` ``z_0`` is shared too and folds likewise. Exactly the same
-    function as :func:`_generic_model`, up to float rounding (tested). An ensemble of reward
-    heads (``num_reward_heads > 1``) is not folded: it reads the full message.
+    function as :func:`_generic_model`, up to float rounding (tested).
     """
     d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
     z0 = wm.encode(p, obs)
@@ -311,21 +310,19 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
 def _folded_reward(wm: WorldModel, p: Params, z0: jax.Array, e: jax.Array, ctx: dict,
                    pessimism: float) -> tuple[Any, Any]:
     """The folded model's reward at step h, ``(ctx_h, z, a) -> (N,)``, and at h = 0,
-    ``a -> (N,)``; adds what it needs to ``ctx`` (a single head folds as the dynamics do, an
-    ensemble of heads reads the message ``e``)."""
+    ``a -> (N,)`` (``WorldModel.score_reward_heads``); adds its folded biases to ``ctx``.
+    Every reward head folds as the dynamics do: a single head's first kernel is (in, mlp),
+    an ensemble's (heads, in, mlp), hence the ellipses."""
     d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
-    if wm.cfg.num_reward_heads > 1:
-        ctx["message"] = e
-        return (lambda c, z, a: wm.reward_value(p, z, a, c["message"], pessimism),
-                lambda a: wm.reward_value(p, z0, a, e[0], pessimism))
     path, d = _first_dense(p["reward"])
     kernel = d["kernel"]
-    ctx["reward"] = e @ kernel[d_z + a_dim:] + d["bias"]  # (H+1, mlp)
-    bias0 = ctx["reward"][0] + z0 @ kernel[:d_z]
+    ctx["reward"] = jnp.einsum("hm,...mo->h...o", e, kernel[..., d_z + a_dim:, :]) + d["bias"]
+    bias0 = ctx["reward"][0] + jnp.einsum("d,...do->...o", z0, kernel[..., :d_z, :])
 
     def read(bias, rows, z, a):
-        pr = {**p, "reward": _replace_first_dense(p["reward"], path, kernel[rows], bias)}
-        return wm.to_scalar(wm.reward(pr, z, a, _EMPTY))
+        pr = {**p, "reward": _replace_first_dense(p["reward"], path, kernel[..., rows, :],
+                                                  bias)}
+        return wm.score_reward_heads(wm.reward_heads(pr, z, a, _EMPTY), pessimism)
 
     return (lambda c, z, a: read(c["reward"], slice(0, d_z + a_dim), z, a),
             lambda a: read(bias0, slice(d_z, d_z + a_dim), _EMPTY, a))

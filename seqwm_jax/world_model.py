@@ -130,12 +130,18 @@ class WorldModel:
 
     def reward_value(self, p: Params, z: jax.Array, a: jax.Array, e: jax.Array,
                      pessimism: float = 0.0) -> jax.Array:
-        """Scalar reward the planner scores: the mixture's :meth:`to_scalar` minus
-        ``pessimism`` times the heads' standard deviation of theirs, ``-> (...,)``."""
-        if pessimism == 0.0:
-            return self.to_scalar(self.reward(p, z, a, e))
-        heads = self.reward_heads(p, z, a, e)
+        """Scalar reward the planner scores, ``-> (...,)``: :meth:`score_reward_heads`."""
+        return self.score_reward_heads(self.reward_heads(p, z, a, e), pessimism)
+
+    def score_reward_heads(self, heads: jax.Array, pessimism: float = 0.0) -> jax.Array:
+        """Reward heads' logits ``(num_reward_heads, ..., num_bins)`` to the planner's scalar
+        ``(...,)``: their mixture's :meth:`to_scalar` minus ``pessimism`` times the heads'
+        standard deviation of theirs."""
+        if self.cfg.num_reward_heads == 1:
+            return self.to_scalar(heads[0])
         mixture = self.to_scalar(math.log_mean_probs(heads, axis=0))
+        if pessimism == 0.0:
+            return mixture
         return mixture - pessimism * jnp.std(self.to_scalar(heads), axis=0)
 
     def Q(self, critic: Params, z: jax.Array, a: jax.Array, e: jax.Array,
