@@ -64,10 +64,11 @@ def team_step_flops(wcfg: WorldModelConfig, spec: EnvSpec, pcfg: PlannerConfig,
     e = n * (d + a + 1)                      # message width
     k = pcfg.iterations if iterations is None else iterations
     enc = _mlp(o, w, d, wcfg.num_enc_layers - 1) if wcfg.num_enc_layers > 1 else o * d
+    heads = wcfg.num_reward_heads
 
     def per_sample(first_za: int, za: int, z: int) -> tuple[int, int]:
         """(MPPI sample, actor rollout) multiply-adds given the first-layer input widths."""
-        dyn_rew = lambda i: _mlp(i, w, d) + _mlp(i, w, bins)  # noqa: E731
+        dyn_rew = lambda i: _mlp(i, w, d) + heads * _mlp(i, w, bins)  # noqa: E731
         terminal = _mlp(z, w, 2 * a) + 2 * _mlp(za, w, bins)  # π at ẑ_H, two Q heads
         sample = dyn_rew(first_za) + (h - 1) * dyn_rew(za) + terminal
         rollout = h * (_mlp(z, w, 2 * a) + dyn_rew(za)) + terminal
@@ -76,8 +77,10 @@ def team_step_flops(wcfg: WorldModelConfig, spec: EnvSpec, pcfg: PlannerConfig,
     out = {}
     for name, (first_za, za, z, fold) in {
         "dense": (d + a + e, d + a + e, d + e, 0),
-        # folded: e_h W_e per step for dynamics, reward, actor; e_H for 2 critic heads; z_0.
-        "executed": (a, d + a, d, (h + 1) * 3 * e * w + 2 * e * w + 2 * d * w),
+        # folded: e_h W_e per step for dynamics, reward heads, actor; e_H for 2 critic heads;
+        # z_0 for dynamics and reward heads.
+        "executed": (a, d + a, d, (h + 1) * (2 + heads) * e * w + 2 * e * w
+                     + (1 + heads) * d * w),
     }.items():
         sample, rollout = per_sample(first_za, za, z)
         bcast = (h + 1) * _mlp(za, w, d) + _mlp(z, w, 2 * a)
