@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FAST_COMPILE
 
 from experiments.wm_error import open_loop_predictions, prediction_errors
 from seqwm_jax.agent import make_agent
@@ -50,7 +51,7 @@ def test_several_reward_heads_report_their_spread():
         lambda x: x + 0.3 * rng.standard_normal(x.shape).astype(np.float32),
         agent.params["reward"])}
     key = jax.random.key(1)
-    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1))(
+    pred = jax.jit(open_loop_predictions, static_argnums=(0, 1), compiler_options=FAST_COMPILE)(
         wm, cfg.update, params, _batch(key), jnp.arange(2), key)
     assert pred["reward_spread"].shape == pred["reward"].shape == (2, H, B)
     assert float(pred["reward_spread"].min()) > 0.0

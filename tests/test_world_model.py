@@ -280,7 +280,7 @@ def test_reward_heads_mix_into_the_reward_and_their_spread_is_the_pessimism():
     each head on the same targets."""
     cfg = WorldModelConfig(latent_dim=16, mlp_dim=32, num_q=2, num_bins=21, num_reward_heads=3)
     wm = WorldModel(cfg, SPEC)
-    p = jax.jit(wm.init)(jax.random.key(0))
+    p = jax.jit(wm.init, compiler_options=FAST_COMPILE)(jax.random.key(0))
     rng = np.random.default_rng(0)  # heads start at zero (TD-MPC2): make them differ
     p["reward"] = jax.tree.map(lambda x: jnp.asarray(x + 0.3 * rng.standard_normal(x.shape),
                                                      jnp.float32), p["reward"])
@@ -288,7 +288,7 @@ def test_reward_heads_mix_into_the_reward_and_their_spread_is_the_pessimism():
     a, e = jnp.zeros((4, 6, 2)), jnp.zeros((4, 6, wm.msg_size))
     target = jnp.linspace(-2.0, 1.0, 24).reshape(4, 6)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
     def evaluate(p):
         heads = wm.reward_heads(p, z, a, e)
         loss = reward_loss(wm, heads, target, 1.0)
