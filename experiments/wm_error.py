@@ -70,11 +70,11 @@ def open_loop_predictions(wm: WorldModel, ucfg, params, batch: Batch, order: jax
                                           jnp.broadcast_to(visible, msgs.rollout.mask.shape)))
         act = batch.action[:, :, agent]
         zs = rollout(wm, p, batch.obs[0, :, agent], act, e)  # (H+1, B, d)
-        out = {"latent": zs, "reward": wm.to_scalar(wm.reward(p, zs[:-1], act, e)),
+        heads = wm.reward_heads(p, zs[:-1], act, e)  # once, for the mixture and the spread
+        out = {"latent": zs, "reward": wm.to_scalar(wm.mix_reward_heads(heads)),
                "q": wm.q_value(p["critic"], zs[0], act[0], e[0], key)}
         if wm.cfg.num_reward_heads > 1:
-            heads = wm.to_scalar(wm.reward_heads(p, zs[:-1], act, e))
-            out["reward_spread"] = jnp.std(heads, axis=0)
+            out["reward_spread"] = jnp.std(wm.to_scalar(heads), axis=0)
         return out
 
     return jax.vmap(agent_predictions)(order)  # row k: the agent at position k

@@ -123,7 +123,11 @@ class WorldModel:
         """Reward logits R(z, a, e): ``-> (..., num_bins)``; see :meth:`to_scalar`. With
         several heads, the log of their mean distribution (its expected bin is the mean of
         theirs)."""
-        heads = self.reward_heads(p, z, a, e)
+        return self.mix_reward_heads(self.reward_heads(p, z, a, e))
+
+    def mix_reward_heads(self, heads: jax.Array) -> jax.Array:
+        """Reward heads' logits ``(num_reward_heads, ..., num_bins)`` to those of their equal
+        mixture ``(..., num_bins)`` (one head: itself)."""
         if self.cfg.num_reward_heads == 1:
             return heads[0]
         return math.log_mean_probs(heads, axis=0)
@@ -137,10 +141,8 @@ class WorldModel:
         """Reward heads' logits ``(num_reward_heads, ..., num_bins)`` to the planner's scalar
         ``(...,)``: their mixture's :meth:`to_scalar` minus ``pessimism`` times the heads'
         standard deviation of theirs."""
-        if self.cfg.num_reward_heads == 1:
-            return self.to_scalar(heads[0])
-        mixture = self.to_scalar(math.log_mean_probs(heads, axis=0))
-        if pessimism == 0.0:
+        mixture = self.to_scalar(self.mix_reward_heads(heads))
+        if pessimism == 0.0 or self.cfg.num_reward_heads == 1:
             return mixture
         return mixture - pessimism * jnp.std(self.to_scalar(heads), axis=0)
 
