@@ -230,9 +230,11 @@ def main(argv: Sequence[str] | None = None) -> None:
           f"{args.seed_index}, {env_steps} env "
           f"steps: success {record['success']:.2f}, {record['exact_steps']} of "
           f"{record['alive_steps']} steps with a known return (γ = {trainer.discount:.3f})")
-    print(markdown(record["rows"], ["position", "episodes", "term", "steps", "mean_q", "mean_g",
-                                    "bias", "mae", "corr", "mean_abs_r", "reward_bias",
-                                    "reward_mae"]))
+    cols = ["position", "episodes", "term", "steps", "mean_q", "mean_g", "bias", "mae", "corr",
+            "mean_abs_r", "reward_bias", "reward_mae"]
+    if "reward_spread" in record["rows"][0]:  # an ensemble of reward heads
+        cols.append("reward_spread")
+    print(markdown(record["rows"], cols))
     print(out)
 
 
