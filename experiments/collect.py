@@ -44,15 +44,22 @@ def read_text(path: str) -> str:
         return f.read()
 
 
-def write_csv(text: str, path: str) -> None:
-    """Writes ``text`` reformatted to ``path``, gzipped (no time stamp) where it ends in .gz."""
+def csv_bytes(text: str, path: str) -> bytes:
+    """``text`` reformatted, as the bytes of ``path``: gzipped without a time stamp (so the
+    same numbers give the same file) where ``path`` ends in ``.gz``."""
     data = reformatted(text).encode()
-    if path.endswith(".gz"):
-        with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as f:
-            f.write(data)
-    else:
-        with open(path, "wb") as f:
-            f.write(data)
+    if not path.endswith(".gz"):
+        return data
+    out = io.BytesIO()  # the header names the file, as GzipFile on an open file does
+    with gzip.GzipFile(os.path.basename(path), "wb", fileobj=out, mtime=0) as f:
+        f.write(data)
+    return out.getvalue()
+
+
+def write_csv(text: str, path: str) -> None:
+    """Writes ``text`` reformatted to ``path`` (:func:`csv_bytes`)."""
+    with open(path, "wb") as f:
+        f.write(csv_bytes(text, path))
 
 
 def collect(run_dir: str, setting_dir: str) -> list[str]:
@@ -87,9 +94,12 @@ def reformat(results: str) -> int:
     for path in sorted(glob.glob(os.path.join(results, "*", "seed*", "*.csv*"))):
         with open(path, "rb") as f:
             before = f.read()
-        write_csv(read_text(path), path)
-        with open(path, "rb") as f:
-            changed += f.read() != before
+        text = (gzip.decompress(before) if path.endswith(".gz") else before).decode()
+        after = csv_bytes(text, path)
+        if after != before:
+            with open(path, "wb") as f:
+                f.write(after)
+            changed += 1
     return changed
 
 
