@@ -176,11 +176,17 @@ def arms_table(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
     return "\n".join(lines)
 
 
+def _thousands(value: float, _position: int) -> str:
+    """An env-step tick as ``40k`` (full numbers overlap on a 9-inch figure)."""
+    return f"{value / 1000:g}k"
+
+
 def figures(groups: dict[str, Runs], out: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
     os.makedirs(out, exist_ok=True)
     for name, runs in groups.items():
@@ -194,9 +200,11 @@ def figures(groups: dict[str, Runs], out: str) -> None:
                 ax.plot(x, mean, marker="o", label=f"mean of {len(runs)} seeds")
                 if len(runs) > 1:
                     ax.fill_between(x, mean - ci, mean + ci, alpha=0.25, label="95% interval")
+                ax.set_xlim(left=0)  # curves read from the start of training
                 ax.set_xlabel(xlabel)
                 ax.set_ylabel(label)
                 ax.grid(alpha=0.3)
+            axes[row, 0].xaxis.set_major_formatter(ticker.FuncFormatter(_thousands))
             if key == "eval/success":
                 for ax in axes[row]:
                     ax.set_ylim(-0.05, 1.05)
