@@ -2,9 +2,10 @@
 
 from types import SimpleNamespace as NS
 
+import jax.numpy as jnp
 import pytest
 
-from experiments.bench.trace import summarise_planes
+from experiments.bench.trace import summarise_planes, trace_calls
 
 
 def kernel(name, start, duration):
@@ -28,3 +29,9 @@ def test_counts_kernels_and_merges_overlapping_streams():
     assert s["top"][0] == {"name": "sm90_gemm_a", "count_per_call": 1.0,
                            "ms_per_call": pytest.approx(40 / 1e6)}
     assert summarise_planes([host]) == {"kernels": 0}
+
+
+def test_trace_calls_runs_the_steps_and_reads_its_own_trace(tmp_path):
+    carry, summary = trace_calls(lambda x: x + 1, jnp.zeros(()), 3, str(tmp_path))
+    assert float(carry) == 3.0
+    assert summary == {"kernels": 0}  # the CPU backend has no GPU stream lines

@@ -8,6 +8,7 @@ per team-step implied by the network sizes.
     python -m experiments.bench.planner            # CPU: smoke sizes; GPU: smoke + paper
     python -m experiments.bench.planner --smoke    # the quick CPU check
     python -m experiments.bench.planner --sizes paper --teams 1 64 1024
+    python -m experiments.bench.planner --sizes paper --skip throughput --profile /tmp/trace
 
 FLOPs count matrix products only (2 per multiply-add), for two Q heads:
 ``dense`` applies every network to the full input ``[z, a, e]`` of every sample (Eq. 6 as
@@ -33,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench import provenance
+from experiments.bench.trace import trace_calls
 from seqwm_jax.config import PlannerConfig, WorldModelConfig
 from seqwm_jax.planner import init_planner_state, plan
 from seqwm_jax.world_model import EnvSpec, WorldModel
@@ -119,6 +121,9 @@ def _median_ms(fn, carry, reps: int, warmup: int):
     return 1e3 * statistics.median(times), carry
 
 
+PROFILED_CALLS = 10
+"""Planner calls traced per row under ``--profile`` (after the timed ones)."""
+
 _CACHE: dict = {}
 
 
@@ -196,11 +201,16 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args) -> dict:
     start = time.perf_counter()
     carry = jax.block_until_ready(call((state, jax.random.key(2), jnp.zeros(()))))
     compile_s = time.perf_counter() - start  # ~0 when an earlier section compiled it
-    ms, (_, _, iters) = _median_ms(call, carry, args.reps, args.warmup)
-    mean_iters = float(iters) / (1 + args.warmup + args.reps)  # over every call made
+    ms, carry = _median_ms(call, carry, args.reps, args.warmup)
+    mean_iters = float(carry[2]) / (1 + args.warmup + args.reps)  # over every call made
     flops = team_step_flops(wcfg, wm.spec, pcfg, mean_iters)
     steps_per_s = b / (ms * 1e-3)
+    profile = {}
+    if args.profile is not None and teams == 0:  # single-team rows: where launches dominate
+        directory = os.path.join(args.profile, f"{size}_n{n}_{pcfg.mode}_{time.time_ns()}")
+        profile = {"profile": trace_calls(call, carry, PROFILED_CALLS, directory, top=8)[1]}
     return {
+        **profile,
         "size": size, "n": n, "teams": teams, "mode": pcfg.mode,
         "kl_threshold": pcfg.kl_threshold, "ms": ms, "first_call_s": compile_s,
         "mean_iterations": mean_iters, "team_steps_per_s": steps_per_s,
@@ -253,6 +263,9 @@ def main() -> None:
                         choices=["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"],
                         help="matmul algorithms to time (latency, throughput) and compare")
     parser.add_argument("--out", default="experiments/results/bench_planner.json")
+    parser.add_argument("--profile", metavar="DIR",
+                        help="also trace each single-team row's planner calls into DIR and add "
+                             "their kernel statistics (experiments.bench.trace) to the row")
     args = parser.parse_args()
     if args.smoke:
         args.sizes, args.teams, args.agents = ["smoke"], [1, 16], [2, 5]
@@ -304,6 +317,9 @@ def main() -> None:
                 rows[-1]["time_saved_vs_first"] = 1.0 - rows[-1]["ms"] / rows[0]["ms"]
             table = _table(rows[-1:], cols).splitlines()
             print("\n".join(table if len(rows) == 1 else table[-1:]), flush=True)
+            if "profile" in rows[-1]:
+                brief = {k: v for k, v in rows[-1]["profile"].items() if k != "top"}
+                print(f"  profile: {json.dumps(brief)}", flush=True)
             write()
     print(f"wrote {args.out}")
 

@@ -11,6 +11,8 @@ faster arithmetic does not.
     with jax.profiler.trace(DIR):
         ...                                 # the calls to look at
     print(summarise(latest_trace(DIR), calls=3))
+
+or, for a function that maps a carry to the next one, ``trace_calls(step, carry, 3, DIR)``.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import collections
 import glob
 import os
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -85,3 +88,14 @@ def summarise_planes(planes: Any, calls: int = 1, top: int = 15) -> dict:
 def summarise(path: str, calls: int = 1, top: int = 15) -> dict:
     """:func:`summarise_planes` of the trace file ``path``."""
     return summarise_planes(jax.profiler.ProfileData.from_file(path).planes, calls, top)
+
+
+def trace_calls(step: Callable[[Any], Any], carry: Any, calls: int, directory: str,
+                top: int = 15) -> tuple[Any, dict]:
+    """Runs ``carry = step(carry)`` ``calls`` times under the profiler, each call waited on
+    (so the trace holds whole calls, not overlapped dispatch), and returns the last carry and
+    :func:`summarise` per call. Warm ``step`` up first: a compile inside the trace is counted."""
+    with jax.profiler.trace(directory):
+        for _ in range(calls):
+            carry = jax.block_until_ready(step(carry))
+    return carry, summarise(latest_trace(directory), calls=calls, top=top)

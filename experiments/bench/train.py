@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench import provenance
-from experiments.bench.trace import latest_trace, summarise
+from experiments.bench.trace import trace_calls
 from seqwm_jax.config import preset
 from seqwm_jax.train import PRETRAIN, SEED, TRAIN, Trainer
 
@@ -52,13 +52,10 @@ def _median_s(trainer: Trainer, ts, phase: int, repeats: int):
 def _profile(trainer: Trainer, ts, phase: int, repeats: int, directory: str):
     """(state, kernel statistics) of ``repeats`` traced iterations of ``phase`` (after
     warm-up; the state is donated to each iteration, so the newest one is returned)."""
-    ts, metrics = trainer.iteration(ts, jnp.int32(phase))
-    jax.block_until_ready(metrics)
-    with jax.profiler.trace(directory):
-        for _ in range(repeats):
-            ts, metrics = trainer.iteration(ts, jnp.int32(phase))
-            jax.block_until_ready(metrics)
-    summary = summarise(latest_trace(directory), calls=repeats)
+    def step(ts):
+        return trainer.iteration(ts, jnp.int32(phase))[0]
+
+    ts, summary = trace_calls(step, jax.block_until_ready(step(ts)), repeats, directory)
     if summary.get("kernels_per_call"):
         summary["kernels_per_update"] = summary["kernels_per_call"] / trainer.num_updates
     return ts, summary
