@@ -8,7 +8,10 @@ fusions and library calls by default but not ``while`` loops and conditionals, a
 64-update scan of a training iteration is one loop of loops. ``loops`` puts those in the
 graphs too, ``none`` turns command buffers off (what the default ones already buy). For one
 planning team ``loops`` was measured slower (6.7-8.3 ms against 6.1, H100, 2026-12-13); the
-update has not been measured with it.
+update has not been measured with it. ``autotune0`` skips XLA's GEMM/fusion autotuning: the
+first training iteration of the default preset compiles for ~111 s on an H200, an eighth of
+Gate's 15-minute target, and the question is how much of that autotuning is and what it
+costs at run time (each row gives both: the timed figure and the first call).
 
     python -m experiments.bench.xla_flags --out $OUT/xla_flags \\
         --planner "--sizes paper --teams 1 128 --skip agents kl matmul" \\
@@ -34,6 +37,7 @@ VARIANTS = {
     "default": "",
     "loops": f"--xla_gpu_enable_command_buffer={_GRAPHED},WHILE,CONDITIONAL",
     "none": "--xla_gpu_enable_command_buffer=",
+    "autotune0": "--xla_gpu_autotune_level=0",
 }
 """Variant name -> flags appended to ``XLA_FLAGS`` (``default``: XLA's own)."""
 
@@ -54,13 +58,13 @@ def summary_rows(variant: str, planner: dict | None, train: dict | None) -> list
     for section in ("latency", "throughput"):
         for r in (planner or {}).get(section, []):
             rows.append(f"| {variant} | planner {section}, {r['teams'] or 1} team(s), "
-                        f"{r['precision']} | {r['ms']:.2f} ms | iterations "
-                        f"{r['mean_iterations']:.2f} |")
+                        f"{r['precision']} | {r['ms']:.2f} ms, first call "
+                        f"{r['first_call_s']:.1f} s | iterations {r['mean_iterations']:.2f} |")
     for r in (train or {}).get("variants", []):
         losses = ", ".join(f"{k} {v:.4f}" for k, v in sorted(r["losses"].items()))
         rows.append(f"| {variant} | training, {r['num_seeds']} seed(s) | "
                     f"{r['updates_per_s']:.1f} updates/s, {r['collected_env_steps_per_s']:.0f} "
-                    f"env steps/s collected | {losses} |")
+                    f"env steps/s collected, first call {r['first_call_s']:.0f} s | {losses} |")
     return rows
 
 
