@@ -1,19 +1,19 @@
 """Regenerates the learning-result table and figures from the committed CSVs.
 
 A setting lives in ``experiments/results/<setting>/`` with the trainer's ``config.json`` and
-one ``seed<k>/eval.csv`` per seed (a ``--train.num-seeds`` run writes exactly this layout).
-The table gives the final success and return (mean and a 95% normal interval over seeds) and
-the first evaluation at which the seeds' mean success reached 0.9; the figures show success
-and return vs env steps and vs wall-clock, mean over seeds with the 95% band. A second table
-compares settings on their training episodes (``metrics.csv``: the planner's sampled actions)
-finished by a common env step, which also covers runs that stopped before an evaluation
-(committed gzipped, ``metrics.csv.gz``, where they are large; either form is read).
-A third gives each seed's training-episode success over the last third of its run and counts
-the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` prints, per seed of one
-setting and per third of its run, the training episodes' reward terms and counters
-(``episode_terms/*``, logged since ``bacb026``): how each seed's return was made.
-``--arms LABEL=SETTING[,SETTING...] ...`` prints arms of a comparison (seeds of several
-settings pooled) at equal env steps ``--at``: mean eval success and the seeds below 0.5.
+one ``seed<k>/eval.csv`` per seed (a ``--train.num-seeds`` run writes exactly this layout). The
+table gives the final success and return (mean and a 95% normal interval over seeds) and the
+first evaluation at which the seeds' mean success reached 0.9; the figures show success and
+return vs env steps and vs wall-clock, mean over seeds with the 95% band (clipped to [0, 1] for
+success). A second table compares settings on their training episodes (``metrics.csv``: the
+planner's sampled actions) finished by a common env step, which also covers runs that stopped
+before an evaluation (committed gzipped, ``metrics.csv.gz``, where they are large; either form
+is read). A third gives each seed's training-episode success over the last third of its run and
+counts the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` prints, per seed
+of one setting and per third of its run, the training episodes' reward terms and counters
+(``episode_terms/*``, logged since ``bacb026``): how each seed's return was made. ``--arms
+LABEL=SETTING[,SETTING...] ...`` prints arms of a comparison (seeds of several settings pooled)
+at equal env steps ``--at``: mean eval success and the seeds below 0.5.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
         [--train-steps 19200] [--terms SETTING] [--arms LABEL=SETTING,... ...] [--at STEP ...]
@@ -199,7 +199,10 @@ def figures(groups: dict[str, Runs], out: str) -> None:
                                   (axes[row, 1], times, "wall-clock (s)")):
                 ax.plot(x, mean, marker="o", label=f"mean of {len(runs)} seeds")
                 if len(runs) > 1:
-                    ax.fill_between(x, mean - ci, mean + ci, alpha=0.25, label="95% interval")
+                    low, high = mean - ci, mean + ci
+                    if key == "eval/success":  # a rate's normal interval can leave [0, 1]
+                        low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
+                    ax.fill_between(x, low, high, alpha=0.25, label="95% interval")
                 ax.set_xlim(left=0)  # curves read from the start of training
                 ax.set_xlabel(xlabel)
                 ax.set_ylabel(label)
