@@ -90,10 +90,17 @@ class WorldModelConfig:
     message_mode: MessageMode = "seq"
     """'seq': predecessors' predicted (z', a) (SeqWM); 'dec': no message (DecWM ablation);
     'cen': every agent's current (z, a) (centralised baseline)."""
+    input_pad_multiple: int = 1
+    """Zero-pads every network's input features to a multiple of this (1: none). The same
+    function and initial values; only the first kernels gain zero rows. The inputs are
+    ``d_z + A + n (d_z + A + 1)`` wide (1,547 for Gate at paper sizes), and a float32 GPU
+    matmul with a width that is not a multiple of 4 runs unvectorised kernels (the trainer's
+    costliest, docs/PERFORMANCE.md); 8 aligns them. Checkpoints need the value they were
+    trained with."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
-                  "num_reward_heads")
+                  "num_reward_heads", "input_pad_multiple")
         if self.latent_dim % self.simnorm_dim:
             raise ValueError(
                 f"WorldModelConfig.latent_dim ({self.latent_dim}) must be a multiple of "

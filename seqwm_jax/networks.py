@@ -7,7 +7,7 @@ leading agent axis, which ``lax.scan`` over the agent sequence indexes directly.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -16,17 +16,46 @@ import jax.numpy as jnp
 from seqwm_jax.math import simnorm
 
 
+def padding(width: int, multiple: int) -> int:
+    """Zero features that round ``width`` up to a multiple of ``multiple``."""
+    return -width % multiple
+
+
+def pad_features(x: jax.Array, multiple: int) -> jax.Array:
+    """``x`` with zero features appended up to a multiple of ``multiple``: ``(..., F) ->
+    (..., F + padding(F, multiple))``."""
+    pad = padding(x.shape[-1], multiple)
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)]) if pad else x
+
+
+def zero_padded_init(init: Callable, pad: int) -> Callable:
+    """A kernel initialiser: ``init`` on the first ``in - pad`` rows of an ``(in, out)`` kernel
+    (the values it would draw without padding), zeros on the last ``pad`` rows. The padded
+    input features are zeros, so those rows get zero gradients and stay zero."""
+    if not pad:
+        return init
+
+    def padded(key: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
+        kernel = init(key, (shape[0] - pad, *shape[1:]), dtype)
+        return jnp.pad(kernel, [(0, pad)] + [(0, 0)] * (len(shape) - 1))
+
+    return padded
+
+
 class NormedLinear(nn.Module):
-    """Dense -> optional dropout -> LayerNorm -> activation ('mish' or 'simnorm')."""
+    """Dense -> optional dropout -> LayerNorm -> activation ('mish' or 'simnorm').
+    ``pad_rows``: trailing input features that are zero padding (:func:`zero_padded_init`)."""
 
     features: int
     activation: str = "mish"
     dropout: float = 0.0
     simnorm_dim: int = 8
+    pad_rows: int = 0
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        x = nn.Dense(self.features)(x)
+        init = zero_padded_init(nn.initializers.lecun_normal(), self.pad_rows)
+        x = nn.Dense(self.features, kernel_init=init)(x)
         if self.dropout > 0.0:
             x = nn.Dropout(self.dropout, deterministic=not train)(x)
         x = nn.LayerNorm()(x)
@@ -41,6 +70,10 @@ class MLP(nn.Module):
     ``out_activation='simnorm'`` makes the output a SimNorm-ed latent (encoder, dynamics);
     ``None`` gives a plain linear head, zero-initialised when ``zero_out`` (reward and Q heads
     start at 0, as in TD-MPC2). ``dropout`` applies to the first hidden layer only.
+    ``input_multiple`` zero-pads the input features to a multiple of it, so that the first
+    layer's matmuls have aligned widths (a GPU float32 GEMM with a width that is not a multiple
+    of 4 runs unvectorised kernels; docs/PERFORMANCE.md); the padded rows of the first kernel
+    are zeros, so the function and the other rows' initial values are those of 1 (no padding).
     """
 
     hidden: Sequence[int]
@@ -49,15 +82,21 @@ class MLP(nn.Module):
     dropout: float = 0.0
     simnorm_dim: int = 8
     zero_out: bool = False
+    input_multiple: int = 1
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        pad = padding(x.shape[-1], self.input_multiple)
+        x = pad_features(x, self.input_multiple)
         for i, width in enumerate(self.hidden):
-            x = NormedLinear(width, dropout=self.dropout if i == 0 else 0.0)(x, train)
+            x = NormedLinear(width, dropout=self.dropout if i == 0 else 0.0,
+                             pad_rows=pad if i == 0 else 0)(x, train)
+        pad = 0 if self.hidden else pad
         if self.out_activation is not None:
-            return NormedLinear(self.out, self.out_activation, simnorm_dim=self.simnorm_dim)(x)
+            return NormedLinear(self.out, self.out_activation, simnorm_dim=self.simnorm_dim,
+                                pad_rows=pad)(x)
         init = nn.initializers.zeros if self.zero_out else nn.initializers.lecun_normal()
-        return nn.Dense(self.out, kernel_init=init)(x)
+        return nn.Dense(self.out, kernel_init=zero_padded_init(init, pad))(x)
 
 
 class Ensemble(nn.Module):
@@ -68,6 +107,7 @@ class Ensemble(nn.Module):
     out: int
     dropout: float = 0.0
     zero_out: bool = True
+    input_multiple: int = 1
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -78,8 +118,8 @@ class Ensemble(nn.Module):
             in_axes=None,
             axis_size=self.num,
         )
-        return stacked(self.hidden, self.out, dropout=self.dropout, zero_out=self.zero_out)(
-            x, train)
+        return stacked(self.hidden, self.out, dropout=self.dropout, zero_out=self.zero_out,
+                       input_multiple=self.input_multiple)(x, train)
 
 
 def concat(*xs: jax.Array) -> jax.Array:

@@ -45,7 +45,7 @@ from flax import struct
 from seqwm_jax import math as sm
 from seqwm_jax.config import PlannerConfig
 from seqwm_jax.message import Message, as_input
-from seqwm_jax.networks import concat
+from seqwm_jax.networks import concat, padding
 from seqwm_jax.world_model import WorldModel
 
 Params = Any
@@ -239,6 +239,14 @@ def _first_dense(tree: Params) -> tuple[tuple[str, ...], dict]:
     return path, node
 
 
+def _kernel_rows(kernel: jax.Array, lo: int, hi: int, multiple: int) -> jax.Array:
+    """Rows ``lo:hi`` of a first-layer kernel ``(..., in, out)``, with the zero rows that
+    networks.MLP's ``input_multiple`` padding of an input ``hi - lo`` wide meets."""
+    rows = kernel[..., lo:hi, :]
+    pad = padding(hi - lo, multiple)
+    return jnp.pad(rows, [(0, 0)] * (rows.ndim - 2) + [(0, pad), (0, 0)]) if pad else rows
+
+
 def _replace_first_dense(tree: Params, path: tuple[str, ...], kernel: jax.Array,
                          bias: jax.Array) -> Params:
     if not path:
@@ -254,9 +262,11 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     ``[z, a] W_za + (e W_e + b)``: ``e_h W_e`` is computed once per horizon step instead of
     once per sample and iteration (the message is ``n (d_z + A + 1)`` wide, the largest part of
     the input). At ``h = 0`` ``z_0`` is shared too and folds likewise. Exactly the same
-    function as :func:`_generic_model`, up to float rounding (tested).
+    function as :func:`_generic_model`, up to float rounding (tested). The per-sample kernels
+    are zero-padded as the networks pad their inputs (``input_pad_multiple``).
     """
-    d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
+    d_z, a_dim, m = wm.cfg.latent_dim, wm.spec.action_size, wm.cfg.input_pad_multiple
+    za, msg = d_z + a_dim, e.shape[-1]
     z0 = wm.encode(p, obs)
 
     def split(name):
@@ -267,28 +277,31 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     dyn_path, dyn_k, dyn_b = split("dynamics")
     act_path, act_k, act_b = split("actor")
     ctx = {
-        "dynamics": e @ dyn_k[d_z + a_dim:] + dyn_b,   # (H+1, mlp)
-        "actor": e @ act_k[d_z:] + act_b,              # (H+1, mlp)
+        "dynamics": e @ dyn_k[za: za + msg] + dyn_b,   # (H+1, mlp)
+        "actor": e @ act_k[d_z: d_z + msg] + act_b,    # (H+1, mlp)
     }
 
     def dyn_params(bias, kernel):
         return {**p, "dynamics": _replace_first_dense(p["dynamics"], dyn_path, kernel, bias)}
 
     reward_at, first_reward = _folded_reward(wm, p, z0, e, ctx, pessimism)
+    dyn_za, dyn_a = _kernel_rows(dyn_k, 0, za, m), _kernel_rows(dyn_k, d_z, za, m)
 
     def step(c, z, a):
-        pd = dyn_params(c["dynamics"], dyn_k[: d_z + a_dim])
+        pd = dyn_params(c["dynamics"], dyn_za)
         return wm.next(pd, z, a, _EMPTY), reward_at(c, z, a)
 
     # h = 0: z_0 is the same for every sample, so only a (N, A) meets a per-sample matmul.
     dyn_b0 = ctx["dynamics"][0] + z0 @ dyn_k[:d_z]
 
     def first_step(a):
-        pd = dyn_params(dyn_b0, dyn_k[d_z: d_z + a_dim])
+        pd = dyn_params(dyn_b0, dyn_a)
         return wm.next(pd, _EMPTY, a, _EMPTY), first_reward(a)
 
+    act_z = _kernel_rows(act_k, 0, d_z, m)
+
     def pi(c, z, k):
-        pa = {**p, "actor": _replace_first_dense(p["actor"], act_path, act_k[:d_z], c["actor"])}
+        pa = {**p, "actor": _replace_first_dense(p["actor"], act_path, act_z, c["actor"])}
         a, info = wm.pi(pa, z, _EMPTY, k)
         return a, info["mean"]
 
@@ -297,8 +310,8 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     critic = jax.tree.map(lambda x: x[heads], p["critic"])
     crit_path, crit = _first_dense(critic)
     crit_k = crit["kernel"]                                         # (2, in, mlp)
-    crit_b = jnp.einsum("m,qmo->qo", e[-1], crit_k[:, d_z + a_dim:]) + crit["bias"]
-    critic = _replace_first_dense(critic, crit_path, crit_k[:, : d_z + a_dim], crit_b)
+    crit_b = jnp.einsum("m,qmo->qo", e[-1], crit_k[:, za: za + msg]) + crit["bias"]
+    critic = _replace_first_dense(critic, crit_path, _kernel_rows(crit_k, 0, za, m), crit_b)
     two_heads = wm._critic.clone(num=2)  # noqa: SLF001 - the Ensemble definition, 2 members
 
     def q(z, a):
@@ -313,19 +326,20 @@ def _folded_reward(wm: WorldModel, p: Params, z0: jax.Array, e: jax.Array, ctx: 
     ``a -> (N,)`` (``WorldModel.score_reward_heads``); adds its folded biases to ``ctx``.
     Every reward head folds as the dynamics do: a single head's first kernel is (in, mlp),
     an ensemble's (heads, in, mlp), hence the ellipses."""
-    d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
+    d_z, a_dim, m = wm.cfg.latent_dim, wm.spec.action_size, wm.cfg.input_pad_multiple
+    za, msg = d_z + a_dim, e.shape[-1]
     path, d = _first_dense(p["reward"])
     kernel = d["kernel"]
-    ctx["reward"] = jnp.einsum("hm,...mo->h...o", e, kernel[..., d_z + a_dim:, :]) + d["bias"]
+    ctx["reward"] = jnp.einsum("hm,...mo->h...o", e, kernel[..., za: za + msg, :]) + d["bias"]
     bias0 = ctx["reward"][0] + jnp.einsum("d,...do->...o", z0, kernel[..., :d_z, :])
 
     def read(bias, rows, z, a):
-        pr = {**p, "reward": _replace_first_dense(p["reward"], path, kernel[..., rows, :],
-                                                  bias)}
+        pr = {**p, "reward": _replace_first_dense(p["reward"], path, rows, bias)}
         return wm.score_reward_heads(wm.reward_heads(pr, z, a, _EMPTY), pessimism)
 
-    return (lambda c, z, a: read(c["reward"], slice(0, d_z + a_dim), z, a),
-            lambda a: read(bias0, slice(d_z, d_z + a_dim), _EMPTY, a))
+    rows_za, rows_a = _kernel_rows(kernel, 0, za, m), _kernel_rows(kernel, d_z, za, m)
+    return (lambda c, z, a: read(c["reward"], rows_za, z, a),
+            lambda a: read(bias0, rows_a, _EMPTY, a))
 
 
 def _agent_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,

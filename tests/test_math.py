@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from seqwm_jax import math
-from seqwm_jax.networks import MLP, Ensemble, NormedLinear
+from seqwm_jax.networks import MLP, Ensemble, NormedLinear, pad_features
 
 BINS, VMIN, VMAX = 101, -10.0, 10.0  # the paper's support: bin width 0.2 in symlog space
 
@@ -174,6 +174,32 @@ def test_dropout_only_in_train_mode():
     both = jax.jit(lambda p, x: (plain.apply({"params": p}, x, True),
                                  plain.apply({"params": p}, x)))(p2, x)
     np.testing.assert_array_equal(*both)
+
+
+@pytest.mark.parametrize("hidden", [(32,), ()], ids=["hidden_first", "output_first"])
+def test_input_padding_keeps_the_function_and_initial_values(hidden):
+    """``input_multiple`` pads a 10-wide input to 16: the first kernel gains 6 zero rows, its
+    other rows and the outputs are those without padding, and the zero rows get no gradient
+    (so training keeps them zero)."""
+    x = jax.random.normal(jax.random.key(0), (4, 10))
+    plain, padded = MLP(hidden, 6), MLP(hidden, 6, input_multiple=8)
+    first = (lambda p: p["NormedLinear_0"]["Dense_0"]) if hidden else (lambda p: p["Dense_0"])
+
+    @jax.jit
+    def run(key, x):
+        p, q = plain.init(key, x)["params"], padded.init(key, x)["params"]
+        loss = lambda q: jnp.sum(jnp.sin(padded.apply({"params": q}, x)))  # noqa: E731
+        return p, q, plain.apply({"params": p}, x), padded.apply({"params": q}, x), \
+            jax.grad(loss)(q)
+
+    p, q, out_plain, out_padded, grads = run(jax.random.key(1), x)
+    assert first(q)["kernel"].shape == (16, first(p)["kernel"].shape[1])
+    np.testing.assert_array_equal(first(q)["kernel"][:10], first(p)["kernel"])
+    np.testing.assert_array_equal(first(q)["kernel"][10:], 0.0)
+    np.testing.assert_allclose(out_padded, out_plain, atol=1e-6)
+    assert float(jnp.abs(first(grads)["kernel"][:10]).max()) > 0.0
+    np.testing.assert_array_equal(first(grads)["kernel"][10:], 0.0)
+    assert pad_features(x, 8).shape == (4, 16) and pad_features(x, 5) is x
 
 
 def test_mlp_and_ensemble_shapes():

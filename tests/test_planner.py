@@ -283,13 +283,17 @@ def test_vmap_over_teams_matches_single_calls_with_kl_freeze(team):
 
 
 ENSEMBLE_WM = WorldModel(dataclasses.replace(WM.cfg, num_reward_heads=3), WM.spec)
+# Inputs padded to multiples of 8 (observation 6 -> 8, actor 54 -> 56; the folded per-sample
+# [z, a] 18 -> 24), with the padded kernel rows random: the fold must not depend on them.
+PADDED_WM = WorldModel(dataclasses.replace(WM.cfg, input_pad_multiple=8), WM.spec)
 
 
-@pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5)],
-                         ids=["one_reward_head", "pessimistic_reward_heads"])
+@pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5), (PADDED_WM, 0.0)],
+                         ids=["one_reward_head", "pessimistic_reward_heads", "padded_inputs"])
 def test_folded_fast_path_equals_public_methods(wm, pessimism):
     """The shared-input folding computes the same functions as WorldModel's methods, with
-    the paper's single reward head and with a pessimistic ensemble of heads."""
+    the paper's single reward head, with a pessimistic ensemble of heads and with padded
+    network inputs."""
     from seqwm_jax.planner import (
         _actor_rollouts,
         _broadcast,

@@ -9,6 +9,7 @@ per team-step implied by the network sizes.
     python -m experiments.bench.planner --smoke    # the quick CPU check
     python -m experiments.bench.planner --sizes paper --teams 1 64 1024
     python -m experiments.bench.planner --sizes paper --skip throughput --profile /tmp/trace
+    python -m experiments.bench.planner --sizes paper --teams 128 --pads 1 8 --skip agents kl
 
 FLOPs count matrix products only (2 per multiply-add), for two Q heads:
 ``dense`` applies every network to the full input ``[z, a, e]`` of every sample (Eq. 6 as
@@ -127,15 +128,17 @@ PROFILED_CALLS = 10
 _CACHE: dict = {}
 
 
-def _setup(size: str, n: int, teams: int, pcfg: PlannerConfig, args):
-    """(world model, params, obs, state, jitted step) for a configuration, built once."""
-    key = (size, n, teams, pcfg, args.train, args.obs_size, args.action_size)
+def _setup(size: str, n: int, teams: int, pcfg: PlannerConfig, args, pad: int = 1):
+    """(world model, params, obs, state, jitted step) for a configuration, built once.
+    ``pad``: ``WorldModelConfig.input_pad_multiple`` (the same function and initial values
+    for every value, so its rows compare like for like)."""
+    key = (size, n, teams, pcfg, args.train, args.obs_size, args.action_size, pad)
     if key in _CACHE:
         return _CACHE[key]
-    wcfg = SIZES[size][0]
+    wcfg = dataclasses.replace(SIZES[size][0], input_pad_multiple=pad)
     spec = EnvSpec(n, args.obs_size, args.action_size, 300)
     wm = WorldModel(wcfg, spec)
-    pkey = ("params", size, n, args.obs_size, args.action_size)
+    pkey = ("params", size, n, args.obs_size, args.action_size, pad)
     if pkey not in _CACHE:
         _CACHE[pkey] = make_params(wm, jax.random.key(0))
     b = max(teams, 1)
@@ -158,10 +161,11 @@ def _precision(name: str):
 
 
 def bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
-              precision: str = "default") -> dict:
+              precision: str = "default", pad: int = 1) -> dict:
     """Times one configuration; ``teams`` = 0 means one unbatched team."""
     with _precision(precision):
-        return {**_bench_one(size, n, teams, pcfg_over, args), "precision": precision}
+        return {**_bench_one(size, n, teams, pcfg_over, args, pad), "precision": precision,
+                "pad": pad}
 
 
 def action_agreement(size: str, teams: int, precisions: list[str], args) -> dict:
@@ -185,10 +189,24 @@ def action_agreement(size: str, teams: int, precisions: list[str], args) -> dict
             **{f"diff_{p}": float(jnp.mean(jnp.abs(a - ref))) for p, a in acts.items()}}
 
 
-def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args) -> dict:
+def pad_agreement(size: str, teams: int, pads: list[int], args) -> dict:
+    """Max |a_pad - a_first| over ``teams`` teams' planned actions: padding computes the same
+    function from the same initial values, so only float rounding may separate them."""
+    _, pcfg = SIZES[size]
+    keys = jax.random.split(jax.random.key(7), teams)
+    acts = {}
+    for pad in pads:
+        _, params, obs, state, step = _setup(size, 2, teams, pcfg, args, pad)
+        acts[pad] = step(params, state, obs, keys)[0]
+    first = acts[pads[0]]
+    return {"teams": teams, **{f"max_diff_pad{m}": float(jnp.max(jnp.abs(a - first)))
+                               for m, a in acts.items()}}
+
+
+def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args, pad: int) -> dict:
     wcfg, pcfg = SIZES[size]
     pcfg = dataclasses.replace(pcfg, **pcfg_over)
-    wm, params, obs, state, step = _setup(size, n, teams, pcfg, args)
+    wm, params, obs, state, step = _setup(size, n, teams, pcfg, args, pad)
     b = max(teams, 1)
 
     def call(carry):
@@ -207,7 +225,8 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args) -> dict:
     steps_per_s = b / (ms * 1e-3)
     profile = {}
     if args.profile is not None and teams == 0:  # single-team rows: where launches dominate
-        directory = os.path.join(args.profile, f"{size}_n{n}_{pcfg.mode}_{time.time_ns()}")
+        directory = os.path.join(args.profile,
+                                 f"{size}_n{n}_{pcfg.mode}_pad{pad}_{time.time_ns()}")
         profile = {"profile": trace_calls(call, carry, PROFILED_CALLS, directory, top=8)[1]}
     return {
         **profile,
@@ -262,6 +281,9 @@ def main() -> None:
     parser.add_argument("--precisions", nargs="+", default=["default"],
                         choices=["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"],
                         help="matmul algorithms to time (latency, throughput) and compare")
+    parser.add_argument("--pads", type=int, nargs="+", default=[1],
+                        help="WorldModelConfig.input_pad_multiple values to time (latency, "
+                             "throughput): 8 aligns the first layers' matmul widths")
     parser.add_argument("--out", default="experiments/results/bench_planner.json")
     parser.add_argument("--profile", metavar="DIR",
                         help="also trace each single-team row's planner calls into DIR and add "
@@ -291,14 +313,16 @@ def main() -> None:
         record["matmul_tflops_fp32"] = matmul_tflops(1024 if on_cpu else 8192)
         print(f"matmul fp32 (default precision): {record['matmul_tflops_fp32']:.3g} TFLOP/s")
         write()
-    cols = ["size", "n", "teams", "mode", "kl_threshold", "precision", "ms", "mean_iterations",
-            "team_steps_per_s", "tflops_dense", "tflops_executed", "first_call_s"]
+    cols = ["size", "n", "teams", "mode", "kl_threshold", "precision", "pad", "ms",
+            "mean_iterations", "team_steps_per_s", "tflops_dense", "tflops_executed",
+            "first_call_s"]
+    variants = [(p, m) for p in args.precisions for m in args.pads]
     plans = {
-        "latency": [(s, 2, 0, {}, p) for s in args.sizes for p in args.precisions],
-        "throughput": [(big, 2, t, {}, p) for t in args.teams for p in args.precisions],
-        "agents": [(big, n, 0, {"mode": m}, "default") for m in ("blocking_free", "sequential")
+        "latency": [(s, 2, 0, {}, *v) for s in args.sizes for v in variants],
+        "throughput": [(big, 2, t, {}, *v) for t in args.teams for v in variants],
+        "agents": [(big, n, 0, {"mode": m}, "default", 1) for m in ("blocking_free", "sequential")
                    for n in args.agents],
-        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)}, "default")
+        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)}, "default", 1)
                for k in args.kl],
     }
     if len(args.precisions) > 1:
@@ -306,13 +330,17 @@ def main() -> None:
             big, 64, ["default", *[p for p in args.precisions if p != "default"]], args)
         print("actions vs default precision:", record["action_agreement"], flush=True)
         write()
+    if len(args.pads) > 1:
+        record["pad_agreement"] = pad_agreement(big, 64, args.pads, args)
+        print("actions vs the first --pads value:", record["pad_agreement"], flush=True)
+        write()
     for name, runs in plans.items():
         if name in args.skip:
             continue
         print(f"\n== {name}", flush=True)
         rows = record[name] = []
-        for size, n, teams, over, precision in runs:
-            rows.append(bench_one(size, n, teams, over, args, precision))
+        for size, n, teams, over, precision, pad in runs:
+            rows.append(bench_one(size, n, teams, over, args, precision, pad))
             if name == "kl":
                 rows[-1]["time_saved_vs_first"] = 1.0 - rows[-1]["ms"] / rows[0]["ms"]
             table = _table(rows[-1:], cols).splitlines()

@@ -5,12 +5,15 @@ config's own schedule: updates/s from the pretraining phase (the ``lax.scan`` of
 updates on replay batches, no collection), collection from the training phase minus that
 (the same updates plus ``num_envs × steps_per_iter`` planner + MJX steps). Medians of repeated
 calls after warm-up. Each figure is measured for every ``--seeds`` count (runs vmapped in one
-program; rates per program and per seed-run), ``--precisions`` matmul algorithm and
-``--num-envs``, with the mean losses of the timed pretraining calls (same state and keys in
-every variant) beside it, so a faster precision that learns worse shows.
+program; rates per program and per seed-run), ``--precisions`` matmul algorithm, ``--pads``
+input padding (``WorldModelConfig.input_pad_multiple``) and ``--num-envs``, with the mean
+losses of the timed pretraining calls (same state and keys in every variant) beside it, so a
+faster precision that learns worse shows (padding computes the same function: its losses
+must agree to rounding).
 
     python -m experiments.bench.train --preset default --task gate --seeds 1 3 \
         --precisions default BF16_BF16_F32
+    python -m experiments.bench.train --preset default --task gate --pads 1 8
     python -m experiments.bench.train --preset smoke        # CPU check
     python -m experiments.bench.train --preset default --profile /tmp/trace   # + kernel profile
 
@@ -104,6 +107,9 @@ def main() -> None:
                         help="seed-runs vmapped in one program")
     parser.add_argument("--precisions", nargs="+", default=["default"],
                         help="TrainConfig.matmul_precision values")
+    parser.add_argument("--pads", type=int, nargs="+", default=[1],
+                        help="WorldModelConfig.input_pad_multiple values (8 aligns the first "
+                             "layers' matmul widths; the same function and initial values)")
     parser.add_argument("--out", default="experiments/results/bench_train.json")
     parser.add_argument("--profile", metavar="DIR",
                         help="trace the first variant's iterations into DIR and summarise them")
@@ -113,26 +119,28 @@ def main() -> None:
               "preset": args.preset, "variants": []}
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     print(f"device {result['device']}  task {args.task}  preset {args.preset}", flush=True)
-    for seeds in args.seeds:
-        for precision in args.precisions:
-            for n in args.num_envs or [base.train.num_envs]:
-                cfg = base.with_(**{"train.num_seeds": seeds, "train.matmul_precision": precision,
-                                    "train.num_envs": n,
-                                    "train.seed_steps": max(base.train.seed_steps,
-                                                            n * base.train.steps_per_iter)})
-                first = not result["variants"]
-                r = bench_variant(cfg, args.repeats, args.profile if first else None)
-                result["variants"].append(r)
-                print(f"seeds {seeds} {precision} envs {n}: {r['updates_per_s']:.1f} updates/s "
-                      f"({r['seed_updates_per_s']:.1f} per seed-run), collection "
-                      f"{r['collected_env_steps_per_s']:.0f} env steps/s, end to end "
-                      f"{r['end_to_end_env_steps_per_s']:.0f}; first call "
-                      f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
-                for phase, prof in r.get("profile", {}).items():
-                    brief = {k: v for k, v in prof.items() if k != "top"}
-                    print(f"  profile {phase}: {json.dumps(brief)}", flush=True)
-                with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
-                    json.dump(result, f, indent=2)
+    grid = [(s, p, m, n) for s in args.seeds for p in args.precisions for m in args.pads
+            for n in args.num_envs or [base.train.num_envs]]
+    for seeds, precision, pad, n in grid:
+        cfg = base.with_(**{"train.num_seeds": seeds, "train.matmul_precision": precision,
+                            "train.num_envs": n, "model.input_pad_multiple": pad,
+                            "train.seed_steps": max(base.train.seed_steps,
+                                                    n * base.train.steps_per_iter)})
+        first = not result["variants"]
+        r = {**bench_variant(cfg, args.repeats, args.profile if first else None),
+             "pad": pad}
+        result["variants"].append(r)
+        print(f"seeds {seeds} {precision} pad {pad} envs {n}: "
+              f"{r['updates_per_s']:.1f} updates/s "
+              f"({r['seed_updates_per_s']:.1f} per seed-run), collection "
+              f"{r['collected_env_steps_per_s']:.0f} env steps/s, end to end "
+              f"{r['end_to_end_env_steps_per_s']:.0f}; first call "
+              f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
+        for phase, prof in r.get("profile", {}).items():
+            brief = {k: v for k, v in prof.items() if k != "top"}
+            print(f"  profile {phase}: {json.dumps(brief)}", flush=True)
+        with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
+            json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":
