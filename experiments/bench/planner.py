@@ -9,6 +9,8 @@ per team-step implied by the network sizes.
     python -m experiments.bench.planner --smoke    # the quick CPU check
     python -m experiments.bench.planner --sizes paper --teams 1 64 1024
     python -m experiments.bench.planner --sizes paper --skip throughput --profile /tmp/trace
+    python -m experiments.bench.planner --sizes paper --skip throughput agents kl \
+        --profile $OUT/ptrace --dump-hlo          # + each traced row's optimised HLO
     python -m experiments.bench.planner --sizes paper --teams 128 --pads 1 8 --skip agents kl
 
 FLOPs count matrix products only (2 per multiply-add), for two Q heads:
@@ -227,7 +229,14 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args, pad: int) -
     if args.profile is not None and teams == 0:  # single-team rows: where launches dominate
         directory = os.path.join(args.profile,
                                  f"{size}_n{n}_{pcfg.mode}_pad{pad}_{time.time_ns()}")
-        profile = {"profile": trace_calls(call, carry, PROFILED_CALLS, directory, top=8)[1]}
+        profile = {"profile": trace_calls(call, carry, PROFILED_CALLS, directory, top=40)[1]}
+    if args.profile is not None and teams == 0 and args.dump_hlo:
+        # The optimised HLO beside the trace: its kernels are named after HLO instructions,
+        # whose metadata names the source function each comes from (one more compile).
+        hlo = plan.lower(wm, pcfg, params, carry[0], obs, jax.random.key(0), 0.99,
+                         train=args.train).compile().as_text()
+        with open(os.path.join(directory, "plan.hlo.txt"), "w") as f:
+            f.write(hlo)
     return {
         **profile,
         "size": size, "n": n, "teams": teams, "mode": pcfg.mode,
@@ -285,6 +294,9 @@ def main() -> None:
                         help="WorldModelConfig.input_pad_multiple values to time (latency, "
                              "throughput): 8 aligns the first layers' matmul widths")
     parser.add_argument("--out", default="experiments/results/bench_planner.json")
+    parser.add_argument("--dump-hlo", action="store_true",
+                        help="with --profile: also write each traced row's optimised HLO "
+                             "(plan.hlo.txt, one more compile per row) beside its trace")
     parser.add_argument("--profile", metavar="DIR",
                         help="also trace each single-team row's planner calls into DIR and add "
                              "their kernel statistics (experiments.bench.trace) to the row")

@@ -1,15 +1,22 @@
-"""FLOPs and bytes of one compiled sequential update (XLA's cost analysis), per target variant.
+"""Matmul FLOPs of one compiled sequential update, per target variant.
 
 The count behind the floors of docs/PERFORMANCE.md ("count before optimising"): the update is
 traced from shapes only (``jax.eval_shape``; nothing is allocated at the preset's sizes),
-compiled for the local backend and XLA's ``cost_analysis`` read. Each ``--variants`` entry
-is ``n_step:td_lambda``, so the cost of the targets' bootstraps shows beside the default:
+compiled for the local backend, and its optimised HLO walked with every loop trip counted
+(``experiments.bench.hlo_flops``). The agents and the horizon are ``lax.scan`` loops, and
+XLA's ``cost_analysis`` counts a loop body once, so its figures (kept as ``xla_*``, with its
+"bytes accessed") are those of one agent and one horizon step of each loop. The broadcast to
+the successors is a conditional skipped for the last agent, so the count is its cheapest
+branches plus ``(n - 1) / n`` of the broadcast. Each ``--variants`` entry is
+``n_step:td_lambda``, so the cost of the targets' bootstraps shows beside the default:
 
     python -m experiments.bench.update_cost --preset default --task gate \
         --variants 1:1 20:1 20:0.8 --out experiments/results/bench/update_cost_cpu.json
 
-On the CPU backend XLA fuses little, so "bytes accessed" is an upper bound of the traffic a
-GPU compile has; the FLOPs are those of the traced program on either.
+Run it on the CPU backend (a GPU compile turns the dots into cuBLAS calls the walk does not
+read); the FLOPs are those of the traced program on either. The ``unaligned_gflop`` column is
+the part in matmuls with an operand as wide as the first layers' unpadded input
+``d_z + A + n (d_z + A + 1)`` (``WorldModelConfig.input_pad_multiple``).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import jax.numpy as jnp
 
 import envs_mjx
 from experiments.bench import provenance
+from experiments.bench.hlo_flops import matmul_flops
 from seqwm_jax import agent
 from seqwm_jax.config import preset
 from seqwm_jax.types import Batch
@@ -48,10 +56,18 @@ def update_cost(cfg, spec: EnvSpec) -> dict:
     compile_s = time.perf_counter() - start
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
+    input_width = spec.action_size + cfg.model.latent_dim + wm.msg_size
+    walked = matmul_flops(compiled.as_text(), by_width={"unaligned": input_width})
+    n = spec.num_agents
+    broadcast = walked["total"] - walked["total_cheapest_branches"]  # n broadcasts' worth
     return {"n_step": ucfg.n_step, "td_lambda": ucfg.td_lambda,
             "policy_times": agent.num_policy_times(ucfg.horizon, ucfg.n_step, ucfg.td_lambda),
-            "gflop": cost.get("flops", float("nan")) / 1e9,
-            "gbytes_accessed": cost.get("bytes accessed", float("nan")) / 1e9,
+            "gflop": (walked["total_cheapest_branches"] + broadcast * (n - 1) / n) / 1e9,
+            "unaligned_gflop": walked["unaligned"] / 1e9,
+            "input_width": input_width,
+            "xla_gflop_loop_bodies_once": cost.get("flops", float("nan")) / 1e9,
+            "xla_gbytes_accessed_loop_bodies_once": cost.get("bytes accessed",
+                                                             float("nan")) / 1e9,
             "compile_s": compile_s}
 
 
@@ -72,8 +88,10 @@ def main() -> None:
         rows.append(update_cost(cfg, spec))
         r = rows[-1]
         print(f"n_step {r['n_step']:>3}  td_lambda {r['td_lambda']:<4}  policy times "
-              f"{r['policy_times']:>3}  {r['gflop']:9.2f} GFLOP  {r['gbytes_accessed']:7.2f} GB "
-              f"accessed  (compiled in {r['compile_s']:.0f} s)", flush=True)
+              f"{r['policy_times']:>3}  {r['gflop']:8.1f} GFLOP, {r['unaligned_gflop']:6.1f} "
+              f"of them {r['input_width']} wide  (XLA's cost analysis, loop bodies once: "
+              f"{r['xla_gflop_loop_bodies_once']:.1f}; compiled in {r['compile_s']:.0f} s)",
+              flush=True)
     if args.out:
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
         with open(args.out, "w") as f:
