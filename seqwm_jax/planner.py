@@ -471,18 +471,23 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
     """
     horizon, a_dim = prev_mean.shape
     k_model, k_actor, k_iter, k_exec, k_bcast = jax.random.split(key, 5)
-    model = _agent_model(wm, p, obs, as_input(msg), k_model, cfg.reward_pessimism)
+    # The named scopes label the compiled program's instructions (their op_name metadata),
+    # so a profile's kernels can be attributed to these phases (experiments.bench.attribute).
+    with jax.named_scope("agent_model"):
+        model = _agent_model(wm, p, obs, as_input(msg), k_model, cfg.reward_pessimism)
     optimism = cfg.value_optimism if train else 0.0  # evaluation plans greedily
 
     if cfg.num_pi_trajs > 0:
-        pi_actions = _actor_rollouts(model, cfg.num_pi_trajs, horizon, k_actor)
+        with jax.named_scope("policy_rollouts"):
+            pi_actions = _actor_rollouts(model, cfg.num_pi_trajs, horizon, k_actor)
 
     # Every iteration's noise in one draw, low-pass filtered in time (App. A.2): no RNG and
     # no filter inside the loop body. (K, N_p, H, A); iteration k uses row k.
-    k_noise, k_value = jax.random.split(k_iter)
-    noise = jax.random.normal(k_noise, (cfg.iterations, cfg.num_samples, horizon, a_dim))
-    noise = filter_noise(noise, cfg.cutoff_ratio, axis=2)
-    value_keys = jax.random.split(k_value, cfg.iterations)
+    with jax.named_scope("noise"):
+        k_noise, k_value = jax.random.split(k_iter)
+        noise = jax.random.normal(k_noise, (cfg.iterations, cfg.num_samples, horizon, a_dim))
+        noise = filter_noise(noise, cfg.cutoff_ratio, axis=2)
+        value_keys = jax.random.split(k_value, cfg.iterations)
 
     def iterate(mean, std, k):
         """One MPPI iteration: sample, evaluate, refit to the weighted elites (Eq. 8)."""
@@ -535,16 +540,18 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
         std=jnp.full((horizon, a_dim), cfg.max_std),
         kl=jnp.full((), jnp.inf), elite_mean=jnp.zeros(()), elite_max=jnp.zeros(()),
     )
-    if cfg.kl_threshold is None:  # a fixed trip count: no per-iteration predicate readback
-        out = jax.lax.fori_loop(0, cfg.iterations, lambda _, c: body(c), init)
-    else:
-        out = jax.lax.while_loop(cond, body, init)
+    with jax.named_scope("mppi_iterations"):
+        if cfg.kl_threshold is None:  # a fixed trip count: no per-iteration predicate readback
+            out = jax.lax.fori_loop(0, cfg.iterations, lambda _, c: body(c), init)
+        else:
+            out = jax.lax.while_loop(cond, body, init)
 
     action = out.mean[0]
     if train:  # explore around the plan: the first step's N(μ_0, σ_0²)
         action = action + out.std[0] * jax.random.normal(k_exec, (a_dim,))
     action = jnp.clip(action, -1.0, 1.0)
-    latent, bcast_action = _broadcast(model, out.mean, k_bcast)
+    with jax.named_scope("broadcast"):
+        latent, bcast_action = _broadcast(model, out.mean, k_bcast)
     return _AgentPlan(action, out.mean, out.std, out.k, out.kl, out.elite_mean, out.elite_max,
                       latent, bcast_action)
 

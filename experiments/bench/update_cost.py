@@ -3,7 +3,7 @@
 The count behind the floors of docs/PERFORMANCE.md ("count before optimising"): the update is
 traced from shapes only (``jax.eval_shape``; nothing is allocated at the preset's sizes),
 compiled for the local backend, and its optimised HLO walked with every loop trip counted
-(``experiments.bench.hlo_flops``). The agents and the horizon are ``lax.scan`` loops, and
+(``experiments.bench.hlo``). The agents and the horizon are ``lax.scan`` loops, and
 XLA's ``cost_analysis`` counts a loop body once, so its figures (kept as ``xla_*``, with its
 "bytes accessed") are those of one agent and one horizon step of each loop. The broadcast to
 the successors is a conditional skipped for the last agent, so the count is its cheapest
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 import envs_mjx
 from experiments.bench import provenance
-from experiments.bench.hlo_flops import matmul_flops
+from experiments.bench.hlo import matmul_flops
 from seqwm_jax import agent
 from seqwm_jax.config import preset
 from seqwm_jax.types import Batch

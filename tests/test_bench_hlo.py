@@ -1,9 +1,9 @@
-"""experiments/bench/hlo_flops.py counts every loop trip, where XLA's cost analysis does not."""
+"""experiments/bench/hlo.py counts every loop trip, where XLA's cost analysis does not."""
 
 import jax
 import jax.numpy as jnp
 
-from experiments.bench.hlo_flops import matmul_flops
+from experiments.bench.hlo import census, matmul_flops
 
 
 def test_counts_loop_trips_and_the_costliest_branch_only():
@@ -24,3 +24,19 @@ def test_counts_loop_trips_and_the_costliest_branch_only():
     xla = compiled.cost_analysis()
     xla = xla[0] if isinstance(xla, list) else xla
     assert xla["flops"] < 0.5 * counted["total"]  # why this module exists
+
+
+def test_census_counts_each_scope_per_loop_trip():
+    x = jnp.ones((64, 64))
+
+    def f(x):
+        with jax.named_scope("outside"):
+            y = jnp.tanh(x @ x)
+        with jax.named_scope("looped"):
+            y = jax.lax.fori_loop(0, 7, lambda i, y: jnp.tanh(y @ x) + 1.0, y)
+        return y
+
+    counts = census(jax.jit(f).lower(x).compile().as_text(), ["outside", "looped"])
+    assert counts["outside"] >= 1
+    assert counts["looped"] >= 7 and counts["looped"] % 7 == 0  # the body's per trip
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")

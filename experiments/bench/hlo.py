@@ -1,0 +1,149 @@
+"""Counting a compiled XLA program from its optimised HLO text, every loop trip included.
+
+XLA's ``cost_analysis()`` counts a ``while`` body once whatever its trip count (a 10-trip
+``fori_loop`` of one matmul reports one matmul's FLOPs), so for the update, whose agents and
+horizon are ``lax.scan`` loops, it reports less than half of what runs. This walks the text
+instead, each instruction weighted by the product of the known trip counts of the loops
+around it; fusions are entered, and of a ``conditional`` only the costliest branch counts
+(one runs).
+
+- :func:`matmul_flops`: each ``dot`` contributes ``2 · prod(output) · prod(contracted)``;
+  ``by_width`` splits the total by the operand widths it names (e.g. the unaligned 1,547-wide
+  input). Read the CPU backend's text: a GPU compile turns most dots into cuBLAS custom calls,
+  which carry no dot.
+- :func:`instruction_scopes` and :func:`census`: the ``jax.named_scope`` each top-level
+  instruction comes from (its ``op_name`` metadata), and how many instructions each scope
+  executes per call, a compile-time proxy of its kernels (``experiments.bench.attribute``
+  counts the real ones in a GPU trace).
+
+    compiled = jax.jit(f).lower(*args).compile()
+    matmul_flops(compiled.as_text(), by_width={"1547 wide": 1547})
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import re
+from collections.abc import Callable, Sequence
+
+_SHAPE = re.compile(r"^%?([\w.\-]+) = \w+\[([\d,]*)\]")
+_DOT = re.compile(r"= \w+\[([\d,]*)\]\S* dot\(%([\w.\-]+), %([\w.\-]+)\)")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+# Instructions that launch nothing: tuples, views and constants.
+_FREE = re.compile(r" (parameter|get-tuple-element|tuple|bitcast|constant|after-all)\(")
+
+Visit = Callable[[str, dict, int, collections.Counter], None]
+
+
+def _computations(hlo_text: str) -> tuple[dict[str, list[str]], str]:
+    """Instruction lines per computation name, and the entry computation's name."""
+    comps: dict[str, list[str]] = {}
+    name, entry = None, None
+    for line in hlo_text.splitlines():
+        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+            head = line.split()
+            name = (head[1] if head[0] == "ENTRY" else head[0]).lstrip("%")
+            comps[name] = []
+            entry = name if head[0] == "ENTRY" else entry
+        elif name is not None and line.startswith("  ") and " = " in line:
+            comps[name].append(line.strip().removeprefix("ROOT "))
+    if entry is None:
+        raise ValueError("no ENTRY computation in the HLO text")
+    return comps, entry
+
+
+def _dims(text: str) -> list[int]:
+    return [int(d) for d in text.split(",") if d]
+
+
+def _walk(comps: dict[str, list[str]], name: str, trips: int, visit: Visit,
+          total: collections.Counter, pick=max, enter_fusions: bool = True) -> None:
+    """Calls ``visit(line, shapes, trips, total)`` for every instruction that runs, loops and
+    calls entered (fusions too if ``enter_fusions``); of a conditional, the branch ``pick``
+    chooses by its ``total["total"]``."""
+    lines = comps[name]
+    shapes = {m.group(1): _dims(m.group(2)) for m in map(_SHAPE.match, lines) if m}
+    for line in lines:
+        if " while(" in line:
+            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+            body = re.search(r"body=%?([\w.\-]+)", line).group(1)
+            _walk(comps, body, trips * (int(trip.group(1)) if trip else 1), visit, total,
+                  pick, enter_fusions)
+        elif " conditional(" in line:
+            costs = []
+            for branch in re.search(r"branch_computations=\{([^}]*)\}", line).group(1).split(","):
+                costs.append(collections.Counter())
+                _walk(comps, branch.strip().lstrip("%"), trips, visit, costs[-1], pick,
+                      enter_fusions)
+            total.update(pick(costs, key=lambda c: c["total"]))
+        elif " call(" in line or (enter_fusions and " fusion(" in line):
+            callee = re.search(r"(?:calls|to_apply)=%?([\w.\-]+)", line).group(1)
+            _walk(comps, callee, trips, visit, total, pick, enter_fusions)
+        else:
+            visit(line, shapes, trips, total)
+
+
+def matmul_flops(hlo_text: str, by_width: dict[str, int] | None = None) -> dict[str, float]:
+    """``{"total": FLOPs, label: FLOPs of the dots with an operand dimension of that width,
+    "total_cheapest_branches": FLOPs}`` of the optimised HLO text of one compiled program
+    (``compiled.as_text()``). ``total`` takes every conditional's costliest branch,
+    ``total_cheapest_branches`` its cheapest: a branch taken on some loop trips only (the
+    update's broadcast, skipped for the last agent) lies between the two."""
+    comps, entry = _computations(hlo_text)
+    widths = dict(by_width or {})
+
+    def visit(line: str, shapes: dict, trips: int, total: collections.Counter) -> None:
+        if (dot := _DOT.search(line)) is None:
+            return
+        out, lhs, rhs = _dims(dot.group(1)), shapes[dot.group(2)], shapes[dot.group(3)]
+        contracted = _dims(re.search(r"lhs_contracting_dims=\{([\d,]*)\}", line).group(1))
+        flops = 2 * math.prod(out) * math.prod(lhs[i] for i in contracted) * trips
+        total["total"] += flops
+        for label, width in widths.items():
+            if width in {*lhs, *rhs, *out}:
+                total[label] += flops
+
+    costliest, cheapest = collections.Counter(), collections.Counter()
+    _walk(comps, entry, 1, visit, costliest)
+    _walk(comps, entry, 1, visit, cheapest, min)
+    return {"total": float(costliest["total"]),
+            **{label: float(costliest[label]) for label in widths},
+            "total_cheapest_branches": float(cheapest["total"])}
+
+
+def scope_of(op_name: str, scopes: Sequence[str]) -> str:
+    """The innermost of ``scopes`` named in an ``op_name`` path, else ``"other"``."""
+    parts = op_name.split("/")
+    for part in reversed(parts):
+        if part in scopes:
+            return part
+    return "other"
+
+
+def instruction_scopes(hlo_text: str, scopes: Sequence[str]) -> dict[str, str]:
+    """Every instruction's name (as written, without ``%``) to its scope (:func:`scope_of`)."""
+    out = {}
+    for line in hlo_text.splitlines():
+        if " = " in line and (m := _OP_NAME.search(line)):
+            name = line.strip().removeprefix("ROOT ").split(" = ")[0].lstrip("%")
+            out[name] = scope_of(m.group(1), scopes)
+    return out
+
+
+def census(hlo_text: str, scopes: Sequence[str]) -> dict[str, int]:
+    """Per scope, the top-level instructions (fusions, library calls, copies, sorts; not
+    tuples, views or constants) one call executes, every loop trip counted: roughly the
+    kernels a GPU launches for it (the backend's fusion decides the exact number)."""
+    comps, entry = _computations(hlo_text)
+
+    def visit(line: str, shapes: dict, trips: int, total: collections.Counter) -> None:
+        if _FREE.search(line):
+            return
+        m = _OP_NAME.search(line)  # copies XLA inserts have none
+        total[scope_of(m.group(1), scopes) if m else "other"] += trips
+        total["total"] += trips
+
+    counts: collections.Counter = collections.Counter()
+    _walk(comps, entry, 1, visit, counts, enter_fusions=False)
+    return dict(counts)
