@@ -644,34 +644,37 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
     actor_s, target_s, boot_s = _slices(ucfg)
 
     # TD targets and consistency targets with the parameters before this step (TD-MPC2).
-    z_pi = jax.lax.stop_gradient(wm.encode(p, x["obs_pi"]))  # (P, B, d)
-    td = _td_target(wm, ucfg, gamma, p, target, z_pi[boot_s], x["e_pi"][boot_s],
-                    batch, k_td)
+    with jax.named_scope("td_target"):
+        z_pi = jax.lax.stop_gradient(wm.encode(p, x["obs_pi"]))  # (P, B, d)
+        td = _td_target(wm, ucfg, gamma, p, target, z_pi[boot_s], x["e_pi"][boot_s],
+                        batch, k_td)
 
     # World-model step (Eq. 3), on the raveled modules.
     dropout_key = k_drop if wm.cfg.dropout > 0 else None
     live = losses.live_mask(batch.ended, ucfg.horizon + 1)  # (H+1, B)
-    (_, m_out), m_grads = jax.value_and_grad(
-        lambda q: _model_loss(wm, ucfg, q, x["obs0"], x["actions"], z_pi[target_s],
-                              x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
-                              dropout_key),
-        has_aux=True)(model_params(p))
-    flat_mp = {k: flat_p[layout.segment(k)] for k in MODEL_KEYS}
-    flat_mg = flat_modules(m_grads)
-    m_updates, m_opt_new = model_tx.update(flat_mg, m_opt, flat_mp)
-    flat_mp_new = optax.apply_updates(flat_mp, m_updates)
-    mp_new = {k: layout.sub(k).unflatten(flat_mp_new[k]) for k in ("encoder", "critic")}
+    with jax.named_scope("model_step"):
+        (_, m_out), m_grads = jax.value_and_grad(
+            lambda q: _model_loss(wm, ucfg, q, x["obs0"], x["actions"], z_pi[target_s],
+                                  x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
+                                  dropout_key),
+            has_aux=True)(model_params(p))
+        flat_mp = {k: flat_p[layout.segment(k)] for k in MODEL_KEYS}
+        flat_mg = flat_modules(m_grads)
+        m_updates, m_opt_new = model_tx.update(flat_mg, m_opt, flat_mp)
+        flat_mp_new = optax.apply_updates(flat_mp, m_updates)
+        mp_new = {k: layout.sub(k).unflatten(flat_mp_new[k]) for k in ("encoder", "critic")}
 
     # Actor step (Eq. 5) with the updated encoder and critic, as TD-MPC2's update_pi.
-    z_new = jax.lax.stop_gradient(wm.encode(mp_new, x["obs_pi"]))
-    (_, a_out), a_grads = jax.value_and_grad(
-        lambda act: _actor_loss(wm, ucfg, act, mp_new["critic"], z_new[actor_s],
-                                x["e_pi"][actor_s], live, scale, k_actor),
-        has_aux=True)(p["actor"])
-    flat_ap = {"actor": flat_p[layout.segment("actor")]}
-    flat_ag = flat_modules({"actor": a_grads})
-    a_updates, a_opt_new = actor_tx.update(flat_ag, a_opt, flat_ap)
-    flat_ap_new = optax.apply_updates(flat_ap, a_updates)
+    with jax.named_scope("actor_step"):
+        z_new = jax.lax.stop_gradient(wm.encode(mp_new, x["obs_pi"]))
+        (_, a_out), a_grads = jax.value_and_grad(
+            lambda act: _actor_loss(wm, ucfg, act, mp_new["critic"], z_new[actor_s],
+                                    x["e_pi"][actor_s], live, scale, k_actor),
+            has_aux=True)(p["actor"])
+        flat_ap = {"actor": flat_p[layout.segment("actor")]}
+        flat_ag = flat_modules({"actor": a_grads})
+        a_updates, a_opt_new = actor_tx.update(flat_ag, a_opt, flat_ap)
+        flat_ap_new = optax.apply_updates(flat_ap, a_updates)
 
     # NaN/inf guard: the whole agent step is atomic; a skipped agent keeps everything.
     ok = _all_finite(m_out["model_loss"], a_out["actor_loss"], flat_mg, flat_ag)
@@ -694,11 +697,12 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
     if wm.cfg.message_mode != "dec":
         p_out = layout.unflatten(flat_p_out)
         z_b = jnp.where(ok, z_new, z_pi)  # encoded with p_out's encoder
-        msgs = jax.lax.cond(
-            is_last, lambda m: m,
-            lambda m: _broadcast(wm, p_out, x["obs0"], x["actions"], z_b, x["e_roll"],
-                                 x["e_pi"], m, agent, k_bcast),
-            msgs)
+        with jax.named_scope("update_broadcast"):
+            msgs = jax.lax.cond(
+                is_last, lambda m: m,
+                lambda m: _broadcast(wm, p_out, x["obs0"], x["actions"], z_b, x["e_roll"],
+                                     x["e_pi"], m, agent, k_bcast),
+                msgs)
 
     metrics = {
         **m_out, **{k: v for k, v in a_out.items() if k != "q_scale"},
@@ -718,7 +722,10 @@ def _update(wm: WorldModel, ucfg: UpdateConfig, state: AgentState, batch: Batch,
     k_order, k_init, k_agents = jax.random.split(key, 3)
     order = (jax.random.permutation(k_order, n) if ucfg.random_order
              else jnp.arange(n))
-    msgs = _initial_messages(wm, ucfg, state.params, batch, k_init)
+    # Named scopes here and in _agent_update label the compiled instructions by phase, so
+    # a profile's kernels can be attributed (experiments.bench.attribute).
+    with jax.named_scope("initial_messages"):
+        msgs = _initial_messages(wm, ucfg, state.params, batch, k_init)
     layout = Layout.of(state.params, lead=1)
     critic_layout = layout.sub("critic")
     carry = _Carry(layout.flatten(state.params), critic_layout.flatten(state.target_critic),

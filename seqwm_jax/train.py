@@ -130,7 +130,8 @@ def replay_updates(wm: WorldModel, ucfg: UpdateConfig, agent: AgentState,
     ``constrain`` maps each sampled batch (e.g. onto a sharding) before its update."""
     def one(agent, k):
         k_sample, k_update = jax.random.split(k)
-        batch = replay.sample(buffer, k_sample, ucfg.batch_size, window)
+        with jax.named_scope("replay_sample"):
+            batch = replay.sample(buffer, k_sample, ucfg.batch_size, window)
         if constrain is not None:
             batch = constrain(batch)
         return update(wm, ucfg, agent, batch, k_update)
@@ -280,7 +281,8 @@ class Trainer:
         def step(carry, k):
             env, planner, stats = carry
             actions, planner = self._act(ts.agent.params, planner, env, k, seeding)
-            nxt = jax.vmap(self.env.step)(env, actions)
+            with jax.named_scope("env_step"):  # (profile attribution, experiments.bench)
+                nxt = jax.vmap(self.env.step)(env, actions)
             end = jnp.maximum(nxt.done, nxt.truncated)
             # A new episode starts from a fresh planner (no stale warm start or caches).
             planner = reset_planner_state(planner, end > 0)
@@ -315,7 +317,8 @@ class Trainer:
 
         def collect(ts):
             ts, chunk = self._collect(ts, k_collect, phase == SEED)
-            return ts.replace(buffer=replay.insert(ts.buffer, chunk))
+            with jax.named_scope("replay_insert"):
+                return ts.replace(buffer=replay.insert(ts.buffer, chunk))
 
         ts = jax.lax.cond(phase == PRETRAIN, lambda t: t, collect, ts)
         _, template = jax.eval_shape(self._updates, ts.agent, ts.buffer, k_update)

@@ -43,3 +43,20 @@ def test_instruction_scopes_read_the_named_scopes_of_a_compiled_program():
     hlo = jax.jit(f).lower(jnp.ones((8, 8))).compile().as_text()
     scopes = instruction_scopes(hlo, ["noise", "broadcast"])
     assert {"noise", "broadcast"} <= set(scopes.values())
+
+
+def test_attribute_dir_reads_a_trace_and_the_hlo_beside_it(tmp_path):
+    from experiments.bench.attribute import attribute_dir
+    from experiments.bench.trace import trace_calls
+
+    def f(x):
+        with jax.named_scope("noise"):
+            return jnp.sin(x) @ x
+
+    step = jax.jit(f)
+    x = jnp.ones((8, 8))
+    trace_calls(lambda c: step(x), step(x), 2, str(tmp_path))
+    (tmp_path / "step.hlo.txt").write_text(step.lower(x).compile().as_text())
+    found = attribute_dir(str(tmp_path), calls=2)
+    assert found["kernels"] == {}  # the CPU backend has no GPU stream lines
+    assert found["census"]["noise"] >= 1

@@ -1,22 +1,27 @@
-"""Which phase of the planner each kernel of a traced call comes from.
+"""Which phase of the planner or the update each kernel of a traced call comes from.
 
 ``experiments.bench.planner --profile DIR --dump-hlo`` leaves, per single-team row, a
-``jax.profiler`` trace and the optimised HLO of the planner (``plan.hlo.txt``). A GPU kernel
-is found in that HLO by its ``hlo_op`` stat where the trace has one, else by its name (XLA
-names a fusion's kernel after the instruction, ``.`` written ``_``), else by the ``XLA Ops``
-event it runs inside (cuBLAS kernels have library names); the instruction's ``op_name``
-metadata then names the planner's ``jax.named_scope`` (``agent_model``, ``policy_rollouts``,
-``noise``, ``mppi_iterations``, ``broadcast``). The table gives kernels and kernel time per
-call for each phase, beside the compile-time census of the same HLO
+``jax.profiler`` trace and the optimised HLO of the planner (``plan.hlo.txt``);
+``experiments.bench.train --profile DIR --dump-hlo`` a trace per phase (``DIR/pretrain``,
+``DIR/train``) and the training iteration's HLO (``DIR/iteration.hlo.txt``). A GPU kernel is
+found in that HLO by its ``hlo_op`` stat where the trace has one, else by its name (XLA names a
+fusion's kernel after the instruction, ``.`` written ``_``), else by the ``XLA Ops`` event it
+runs inside (cuBLAS kernels have library names); the instruction's ``op_name`` metadata then
+names the ``jax.named_scope`` it was traced in: the planner's (``agent_model``,
+``policy_rollouts``, ``noise``, ``mppi_iterations``, ``broadcast``) and the update's
+(``initial_messages``, ``td_target``, ``model_step``, ``actor_step``, ``update_broadcast``) and
+the trainer's (``env_step``, ``replay_insert``, ``replay_sample``). The table gives kernels and
+kernel time per call for each phase, beside the compile-time census of the same HLO
 (``experiments.bench.hlo.census``), so the phases to shorten are read off measurements.
 
-    python -m experiments.bench.attribute ROW_DIR [--calls 10]
+    python -m experiments.bench.attribute ROW_DIR [ROW_DIR ...] [--calls 10]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import glob
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -24,6 +29,9 @@ from typing import Any
 from experiments.bench.hlo import census, instruction_scopes
 
 PLANNER_SCOPES = ("agent_model", "policy_rollouts", "noise", "mppi_iterations", "broadcast")
+UPDATE_SCOPES = ("initial_messages", "td_target", "model_step", "actor_step",
+                 "update_broadcast")
+TRAINER_SCOPES = ("env_step", "replay_insert", "replay_sample")
 
 
 def _stat(event: Any, key: str) -> Any:
@@ -74,14 +82,20 @@ def attribute_planes(planes: Any, scopes: dict[str, str], calls: int = 1) -> dic
     return result
 
 
-def attribute_dir(directory: str, calls: int, phases: Sequence[str] = PLANNER_SCOPES) -> dict:
-    """:func:`attribute_planes` of the trace under ``directory`` with its ``plan.hlo.txt``,
-    and the HLO's census (instructions per call) per phase."""
+def attribute_dir(directory: str, calls: int,
+                  phases: Sequence[str] = PLANNER_SCOPES + UPDATE_SCOPES + TRAINER_SCOPES
+                  ) -> dict:
+    """:func:`attribute_planes` of the trace under ``directory`` with the ``*.hlo.txt`` in it
+    (or in its parent), and the HLO's census (instructions per call) per phase."""
     import jax
 
     from experiments.bench.trace import latest_trace
 
-    with open(os.path.join(directory, "plan.hlo.txt")) as f:
+    found = (glob.glob(os.path.join(directory, "*.hlo.txt"))
+             or glob.glob(os.path.join(directory, os.pardir, "*.hlo.txt")))
+    if not found:
+        raise FileNotFoundError(f"no *.hlo.txt in {directory} or its parent (--dump-hlo)")
+    with open(found[0]) as f:
         hlo = f.read()
     planes = jax.profiler.ProfileData.from_file(latest_trace(directory)).planes
     return {"kernels": attribute_planes(planes, instruction_scopes(hlo, phases), calls),
@@ -90,8 +104,10 @@ def attribute_dir(directory: str, calls: int, phases: Sequence[str] = PLANNER_SC
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("dirs", nargs="+", help="row directories of a --profile --dump-hlo run")
-    parser.add_argument("--calls", type=int, default=10, help="planner calls per trace")
+    parser.add_argument("dirs", nargs="+", help="trace directories of a --profile --dump-hlo run")
+    parser.add_argument("--calls", type=int, default=10,
+                        help="calls per trace (the planner bench traces 10, the trainer "
+                             "bench --repeats)")
     args = parser.parse_args()
     for directory in args.dirs:
         found = attribute_dir(directory, args.calls)

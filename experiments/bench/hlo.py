@@ -113,11 +113,12 @@ def matmul_flops(hlo_text: str, by_width: dict[str, int] | None = None) -> dict[
 
 
 def scope_of(op_name: str, scopes: Sequence[str]) -> str:
-    """The innermost of ``scopes`` named in an ``op_name`` path, else ``"other"``."""
-    parts = op_name.split("/")
-    for part in reversed(parts):
-        if part in scopes:
-            return part
+    """The innermost of ``scopes`` named in an ``op_name`` path (as itself or inside a
+    transformation's name, e.g. ``transpose(jvp(model_step))``), else ``"other"``."""
+    for part in reversed(op_name.split("/")):
+        core = re.sub(r"^(?:[\w]+\()+|\)+$", "", part)
+        if core in scopes:
+            return core
     return "other"
 
 

@@ -16,6 +16,8 @@ must agree to rounding).
     python -m experiments.bench.train --preset default --task gate --pads 1 8
     python -m experiments.bench.train --preset smoke        # CPU check
     python -m experiments.bench.train --preset default --profile /tmp/trace   # + kernel profile
+    python -m experiments.bench.train --preset default --profile $OUT/ttrace --dump-hlo
+    python -m experiments.bench.attribute $OUT/ttrace/pretrain $OUT/ttrace/train --calls 3
 
 ``--profile DIR`` also traces ``--repeats`` pretraining and training iterations of the first
 variant and adds their kernel statistics (``experiments.bench.trace``: kernels, busy time and
@@ -64,7 +66,17 @@ def _profile(trainer: Trainer, ts, phase: int, repeats: int, directory: str):
     return ts, summary
 
 
-def bench_variant(cfg, repeats: int, profile_dir: str | None = None) -> dict:
+def _dump_hlo(trainer: Trainer, ts, directory: str) -> None:
+    """The training iteration's optimised HLO (``iteration.hlo.txt``, one more compile), for
+    ``experiments.bench.attribute`` to name the phase of each traced kernel."""
+    hlo = trainer.iteration.lower(ts, jnp.int32(TRAIN)).compile().as_text()
+    os.makedirs(directory, exist_ok=True)
+    with open(os.path.join(directory, "iteration.hlo.txt"), "w") as f:
+        f.write(hlo)
+
+
+def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
+                  dump_hlo: bool = False) -> dict:
     tc = cfg.train
     trainer = Trainer(cfg)
     start = time.perf_counter()
@@ -82,6 +94,8 @@ def bench_variant(cfg, repeats: int, profile_dir: str | None = None) -> dict:
         for name, phase in (("pretrain", PRETRAIN), ("train", TRAIN)):
             ts, profile[name] = _profile(trainer, ts, phase, repeats,
                                          os.path.join(profile_dir, name))
+        if dump_hlo:  # one program serves both phases (the phase is an argument)
+            _dump_hlo(trainer, ts, profile_dir)
         profile = {"profile": profile}
     return {**profile, "num_seeds": tc.num_seeds, "precision": tc.matmul_precision,
             "num_envs": tc.num_envs, "steps_per_iter": tc.steps_per_iter,
@@ -113,6 +127,9 @@ def main() -> None:
     parser.add_argument("--out", default="experiments/results/bench_train.json")
     parser.add_argument("--profile", metavar="DIR",
                         help="trace the first variant's iterations into DIR and summarise them")
+    parser.add_argument("--dump-hlo", action="store_true",
+                        help="with --profile: also write the iteration's optimised HLO beside "
+                             "each trace (iteration.hlo.txt; one more compile)")
     args = parser.parse_args()
     base = preset(args.preset, task=args.task)
     result = {**provenance(), "task": args.task,
@@ -127,8 +144,8 @@ def main() -> None:
                             "train.seed_steps": max(base.train.seed_steps,
                                                     n * base.train.steps_per_iter)})
         first = not result["variants"]
-        r = {**bench_variant(cfg, args.repeats, args.profile if first else None),
-             "pad": pad}
+        r = {**bench_variant(cfg, args.repeats, args.profile if first else None,
+                             args.dump_hlo), "pad": pad}
         result["variants"].append(r)
         print(f"seeds {seeds} {precision} pad {pad} envs {n}: "
               f"{r['updates_per_s']:.1f} updates/s "
