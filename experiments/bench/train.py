@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench import provenance
+from experiments.bench.attribute import attribute_dir
 from experiments.bench.trace import trace_calls
 from seqwm_jax.config import preset
 from seqwm_jax.train import PRETRAIN, SEED, TRAIN, Trainer
@@ -67,8 +68,9 @@ def _profile(trainer: Trainer, ts, phase: int, repeats: int, directory: str):
 
 
 def _dump_hlo(trainer: Trainer, ts, directory: str) -> None:
-    """The training iteration's optimised HLO (``iteration.hlo.txt``, one more compile), for
-    ``experiments.bench.attribute`` to name the phase of each traced kernel."""
+    """The training iteration's optimised HLO (``iteration.hlo.txt``; the timed calls compiled
+    it, so this is a cache hit), for ``experiments.bench.attribute`` to name the phase of each
+    traced kernel."""
     hlo = trainer.iteration.lower(ts, jnp.int32(TRAIN)).compile().as_text()
     os.makedirs(directory, exist_ok=True)
     with open(os.path.join(directory, "iteration.hlo.txt"), "w") as f:
@@ -96,6 +98,9 @@ def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
                                          os.path.join(profile_dir, name))
         if dump_hlo:  # one program serves both phases (the phase is an argument)
             _dump_hlo(trainer, ts, profile_dir)
+            for name in profile:  # each kernel's phase, read here: the traces are large
+                found = attribute_dir(os.path.join(profile_dir, name), repeats)
+                profile[name]["phases"] = found["kernels"]
         profile = {"profile": profile}
     return {**profile, "num_seeds": tc.num_seeds, "precision": tc.matmul_precision,
             "num_envs": tc.num_envs, "steps_per_iter": tc.steps_per_iter,
@@ -129,7 +134,7 @@ def main() -> None:
                         help="trace the first variant's iterations into DIR and summarise them")
     parser.add_argument("--dump-hlo", action="store_true",
                         help="with --profile: also write the iteration's optimised HLO beside "
-                             "each trace (iteration.hlo.txt; one more compile)")
+                             "each trace (iteration.hlo.txt)")
     args = parser.parse_args()
     base = preset(args.preset, task=args.task)
     result = {**provenance(), "task": args.task,
@@ -154,8 +159,11 @@ def main() -> None:
               f"{r['end_to_end_env_steps_per_s']:.0f}; first call "
               f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
         for phase, prof in r.get("profile", {}).items():
-            brief = {k: v for k, v in prof.items() if k != "top"}
+            brief = {k: v for k, v in prof.items() if k not in ("top", "phases")}
             print(f"  profile {phase}: {json.dumps(brief)}", flush=True)
+            for name, v in prof.get("phases", {}).items():
+                print(f"    {name:>16}: {v['kernels']:9.1f} kernels, {v['ms']:8.3f} ms "
+                      "per iteration", flush=True)
         with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
             json.dump(result, f, indent=2)
 
