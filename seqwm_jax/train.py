@@ -90,12 +90,13 @@ class EpisodeStats:
 
     def means(self) -> dict[str, jax.Array]:
         """Per finished episode: ``episode_return``, ``episode_success`` and, per env metric,
-        ``episode_terms/<name>``; plus the count ``episodes``."""
-        count = jnp.maximum(self.finished, 1.0)
+        ``episode_terms/<name>``; plus the count ``episodes``. NaN where none finished (a 0
+        would read as a failed episode in the CSV and TensorBoard)."""
         out = {"episodes": self.finished}
         for k, v in self.totals.items():
             key = f"episode_{k}" if k in ("return", "success") else f"episode_terms/{k}"
-            out[key] = v / count
+            out[key] = jnp.where(self.finished > 0, v / jnp.maximum(self.finished, 1.0),
+                                 jnp.nan)
         return out
 
     def cleared(self) -> EpisodeStats:
