@@ -21,11 +21,19 @@ def padding(width: int, multiple: int) -> int:
     return -width % multiple
 
 
+def zero_pad(x: jax.Array, pad: int, axis: int = -1) -> jax.Array:
+    """``x`` with ``pad`` zeros appended along ``axis`` (``x`` itself when ``pad`` is 0)."""
+    if not pad:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, pad)
+    return jnp.pad(x, widths)
+
+
 def pad_features(x: jax.Array, multiple: int) -> jax.Array:
     """``x`` with zero features appended up to a multiple of ``multiple``: ``(..., F) ->
     (..., F + padding(F, multiple))``."""
-    pad = padding(x.shape[-1], multiple)
-    return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)]) if pad else x
+    return zero_pad(x, padding(x.shape[-1], multiple))
 
 
 def zero_padded_init(init: Callable, pad: int) -> Callable:
@@ -36,8 +44,7 @@ def zero_padded_init(init: Callable, pad: int) -> Callable:
         return init
 
     def padded(key: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
-        kernel = init(key, (shape[0] - pad, *shape[1:]), dtype)
-        return jnp.pad(kernel, [(0, pad)] + [(0, 0)] * (len(shape) - 1))
+        return zero_pad(init(key, (shape[0] - pad, *shape[1:]), dtype), pad, axis=0)
 
     return padded
 

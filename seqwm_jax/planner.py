@@ -45,7 +45,7 @@ from flax import struct
 from seqwm_jax import math as sm
 from seqwm_jax.config import PlannerConfig
 from seqwm_jax.message import Message, as_input
-from seqwm_jax.networks import concat, padding
+from seqwm_jax.networks import concat, padding, zero_pad
 from seqwm_jax.world_model import WorldModel
 
 Params = Any
@@ -242,9 +242,7 @@ def _first_dense(tree: Params) -> tuple[tuple[str, ...], dict]:
 def _kernel_rows(kernel: jax.Array, lo: int, hi: int, multiple: int) -> jax.Array:
     """Rows ``lo:hi`` of a first-layer kernel ``(..., in, out)``, with the zero rows that
     networks.MLP's ``input_multiple`` padding of an input ``hi - lo`` wide meets."""
-    rows = kernel[..., lo:hi, :]
-    pad = padding(hi - lo, multiple)
-    return jnp.pad(rows, [(0, 0)] * (rows.ndim - 2) + [(0, pad), (0, 0)]) if pad else rows
+    return zero_pad(kernel[..., lo:hi, :], padding(hi - lo, multiple), axis=-2)
 
 
 def _replace_first_dense(tree: Params, path: tuple[str, ...], kernel: jax.Array,

@@ -5,7 +5,7 @@ from types import SimpleNamespace as NS
 import jax.numpy as jnp
 import pytest
 
-from experiments.bench.trace import summarise_planes, trace_calls
+from experiments.bench.trace import describe, summarise_planes, trace_calls
 
 
 def kernel(name, start, duration):
@@ -35,3 +35,10 @@ def test_trace_calls_runs_the_steps_and_reads_its_own_trace(tmp_path):
     carry, summary = trace_calls(lambda x: x + 1, jnp.zeros(()), 3, str(tmp_path))
     assert float(carry) == 3.0
     assert summary == {"kernels": 0}  # the CPU backend has no GPU stream lines
+
+
+def test_describe_prints_the_figures_then_the_phases():
+    lines = describe({"kernels_per_call": 3.0, "top": [], "phases": {
+        "noise": {"kernels": 2.0, "ms": 0.5}}}, "train")
+    assert lines[0] == '  profile train: {"kernels_per_call": 3.0}'
+    assert lines[1].split() == ["noise:", "2.0", "kernels,", "0.500", "ms", "per", "call"]

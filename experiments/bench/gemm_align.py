@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench import provenance
-from seqwm_jax.networks import pad_features, padding
+from seqwm_jax.networks import pad_features, padding, zero_pad
 
 # (name, rows M, input width K, output width N) at paper sizes, 2 agents, obs 25, A = 3.
 SHAPES = [
@@ -40,11 +40,8 @@ FORMS = ("forward", "input_grad", "weight_grad")
 
 def _product(form: str, multiple: int):
     """``(x (M, K), w (K, N), g (M, N)) -> product``, the K axis zero-padded to ``multiple``."""
-    def padded_rows(w):
-        return jnp.pad(w, ((0, padding(w.shape[0], multiple)), (0, 0)))
-
     def run(x, w, g):
-        xp, wp = pad_features(x, multiple), padded_rows(w)
+        xp, wp = pad_features(x, multiple), zero_pad(w, padding(w.shape[0], multiple), axis=0)
         if form == "forward":
             return xp @ wp                 # (M, N)
         if form == "input_grad":

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 
 from experiments.bench import provenance
 from experiments.bench.attribute import attribute_dir
-from experiments.bench.trace import trace_calls
+from experiments.bench.trace import describe, trace_calls
 from seqwm_jax.config import PlannerConfig, WorldModelConfig
 from seqwm_jax.planner import init_planner_state, plan
 from seqwm_jax.world_model import EnvSpec, WorldModel
@@ -231,15 +231,15 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args, pad: int) -
         directory = os.path.join(args.profile,
                                  f"{size}_n{n}_{pcfg.mode}_pad{pad}_{time.time_ns()}")
         profile = {"profile": trace_calls(call, carry, PROFILED_CALLS, directory, top=40)[1]}
-    if args.profile is not None and teams == 0 and args.dump_hlo:
-        # The optimised HLO beside the trace: its kernels are named after HLO instructions,
-        # whose metadata names the source function each comes from (the timed calls
-        # compiled it, so this is a cache hit).
-        hlo = plan.lower(wm, pcfg, params, carry[0], obs, jax.random.key(0), 0.99,
-                         train=args.train).compile().as_text()
-        with open(os.path.join(directory, "plan.hlo.txt"), "w") as f:
-            f.write(hlo)
-        profile["profile"]["phases"] = attribute_dir(directory, PROFILED_CALLS)["kernels"]
+        if args.dump_hlo:
+            # The optimised HLO beside the trace: its kernels are named after HLO
+            # instructions, whose metadata names the source function each comes from (the
+            # timed calls compiled it, so this is a cache hit).
+            hlo = plan.lower(wm, pcfg, params, carry[0], obs, jax.random.key(0), 0.99,
+                             train=args.train).compile().as_text()
+            with open(os.path.join(directory, "plan.hlo.txt"), "w") as f:
+                f.write(hlo)
+            profile["profile"]["phases"] = attribute_dir(directory, PROFILED_CALLS)["kernels"]
     return {
         **profile,
         "size": size, "n": n, "teams": teams, "mode": pcfg.mode,
@@ -361,12 +361,7 @@ def main() -> None:
             table = _table(rows[-1:], cols).splitlines()
             print("\n".join(table if len(rows) == 1 else table[-1:]), flush=True)
             if "profile" in rows[-1]:
-                brief = {k: v for k, v in rows[-1]["profile"].items()
-                         if k not in ("top", "phases")}
-                print(f"  profile: {json.dumps(brief)}", flush=True)
-                for phase, v in rows[-1]["profile"].get("phases", {}).items():
-                    print(f"    {phase:>16}: {v['kernels']:7.1f} kernels, {v['ms']:.3f} ms",
-                          flush=True)
+                print("\n".join(describe(rows[-1]["profile"])), flush=True)
             write()
     print(f"wrote {args.out}")
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import glob
+import json
 import os
 from collections.abc import Callable
 from typing import Any
@@ -99,3 +100,13 @@ def trace_calls(step: Callable[[Any], Any], carry: Any, calls: int, directory: s
         for _ in range(calls):
             carry = jax.block_until_ready(step(carry))
     return carry, summarise(latest_trace(directory), calls=calls, top=top)
+
+
+def describe(summary: dict, label: str = "") -> list[str]:
+    """Printable lines of a :func:`summarise` row: its figures (without the kernel list), then
+    its ``phases`` where ``experiments.bench.attribute`` added them (kernels and ms per call)."""
+    brief = {k: v for k, v in summary.items() if k not in ("top", "phases")}
+    lines = [f"  profile{' ' + label if label else ''}: {json.dumps(brief)}"]
+    lines += [f"    {phase:>16}: {v['kernels']:9.1f} kernels, {v['ms']:8.3f} ms per call"
+              for phase, v in summary.get("phases", {}).items()]
+    return lines

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from experiments.bench import provenance
 from experiments.bench.attribute import attribute_dir
-from experiments.bench.trace import trace_calls
+from experiments.bench.trace import describe, trace_calls
 from seqwm_jax.config import preset
 from seqwm_jax.train import PRETRAIN, SEED, TRAIN, Trainer
 
@@ -159,11 +159,7 @@ def main() -> None:
               f"{r['end_to_end_env_steps_per_s']:.0f}; first call "
               f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
         for phase, prof in r.get("profile", {}).items():
-            brief = {k: v for k, v in prof.items() if k not in ("top", "phases")}
-            print(f"  profile {phase}: {json.dumps(brief)}", flush=True)
-            for name, v in prof.get("phases", {}).items():
-                print(f"    {name:>16}: {v['kernels']:9.1f} kernels, {v['ms']:8.3f} ms "
-                      "per iteration", flush=True)
+            print("\n".join(describe(prof, phase)), flush=True)
         with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
             json.dump(result, f, indent=2)
 
