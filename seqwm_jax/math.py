@@ -102,6 +102,17 @@ def simnorm(x: jax.Array, group_size: int) -> jax.Array:
     return jax.nn.softmax(x, axis=-1).reshape(shape)
 
 
+def two_distinct_heads(key: jax.Array, num_heads: int) -> jax.Array:
+    """Two distinct ensemble members drawn uniformly (TD-MPC2's critic pair): ``(2,)`` int.
+
+    first ~ U{0..Q-1}, second = first + U{1..Q-1} mod Q: the distribution of
+    ``choice(Q, 2, replace=False)`` without its sort-based shuffle.
+    """
+    k1, k2 = jax.random.split(key)
+    first = jax.random.randint(k1, (), 0, num_heads)
+    return jnp.stack([first, (first + jax.random.randint(k2, (), 1, num_heads)) % num_heads])
+
+
 def gaussian_log_prob(eps: jax.Array, log_std: jax.Array) -> jax.Array:
     """Log-density of ``mu + eps * exp(log_std)`` under N(mu, std^2), summed over the last axis."""
     residual = -0.5 * jnp.square(eps) - log_std

@@ -189,20 +189,13 @@ class _AgentModel(NamedTuple):
     q: Any
 
 
-def _two_heads(key: jax.Array, num_q: int) -> jax.Array:
-    """Two distinct critic heads, uniformly at random (as ``WorldModel.q_value``): ``(2,)``."""
-    k1, k2 = jax.random.split(key)
-    first = jax.random.randint(k1, (), 0, num_q)
-    return jnp.stack([first, (first + jax.random.randint(k2, (), 1, num_q)) % num_q])
-
-
 def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
                    key: jax.Array, pessimism: float = 0.0) -> _AgentModel:
     """Through the public WorldModel methods with the full message input (any compatible
     object; also the reference the folded model is tested against). ``e``: (H+1, msg);
     ``pessimism``: as ``PlannerConfig.reward_pessimism`` (``WorldModel.reward_value``).
 
-    With a ``Q`` method (all heads) ``q`` returns the planner's two heads (:func:`_two_heads`),
+    With a ``Q`` method (all heads) ``q`` returns the two heads ``sm.two_distinct_heads`` draws,
     the same as the folded model; otherwise ``q_value(key)`` twice.
     """
     z0 = wm.encode(p, obs)
@@ -217,7 +210,7 @@ def _generic_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
         return a, info["mean"]
 
     if hasattr(wm, "Q"):
-        heads = _two_heads(key, wm.cfg.num_q)
+        heads = sm.two_distinct_heads(key, wm.cfg.num_q)
 
         def q(z, a):
             return wm.to_scalar(wm.Q(p["critic"], z, a, e[-1])[heads])
@@ -305,7 +298,7 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
         return a, info["mean"]
 
     # Terminal Q: two random heads (fixed for this agent and step), and only those two run.
-    heads = _two_heads(key, wm.cfg.num_q)
+    heads = sm.two_distinct_heads(key, wm.cfg.num_q)
     critic = jax.tree.map(lambda x: x[heads], p["critic"])
     crit_path, crit = _first_dense(critic)
     crit_k = crit["kernel"]                                         # (2, in, mlp)

@@ -185,12 +185,7 @@ class WorldModel:
                 key: jax.Array, reduce: str = "avg") -> jax.Array:
         """Scalar Q from two random heads, averaged ('avg', planning/actor) or min ('min',
         TD targets) as in TD-MPC2: ``-> (...,)``."""
-        # Two distinct heads, uniformly: first ~ U{0..Q-1}, second = first + U{1..Q-1} mod Q.
-        # (Same distribution as choice(replace=False), without its sort-based shuffle.)
-        k1, k2 = jax.random.split(key)
-        first = jax.random.randint(k1, (), 0, self.cfg.num_q)
-        second = (first + jax.random.randint(k2, (), 1, self.cfg.num_q)) % self.cfg.num_q
-        heads = jnp.stack([first, second])
+        heads = math.two_distinct_heads(key, self.cfg.num_q)
         # Evaluate only the two drawn heads (their parameters gathered), not all num_q: the TD
         # target and the actor loss would otherwise spend num_q/2 times the critic FLOPs.
         pair = jax.tree.map(lambda x: x[heads], critic)

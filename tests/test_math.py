@@ -140,6 +140,17 @@ def test_tanh_squash_log_prob_is_change_of_variables():
     np.testing.assert_allclose(log_prob_a[0], expected, atol=1e-4)
 
 
+
+def test_two_distinct_heads_are_a_uniform_pair_without_replacement():
+    """Over many keys every ordered pair of distinct heads appears, each about 1/(Q(Q-1))."""
+    q = 5
+    keys = jax.random.split(jax.random.key(0), 20_000)
+    pairs = np.asarray(jax.jit(jax.vmap(lambda k: math.two_distinct_heads(k, q)))(keys))
+    assert pairs.shape == (20_000, 2) and np.all(pairs[:, 0] != pairs[:, 1])
+    counts = np.zeros((q, q))
+    np.add.at(counts, (pairs[:, 0], pairs[:, 1]), 1)
+    off_diagonal = counts[~np.eye(q, dtype=bool)] / len(pairs)
+    np.testing.assert_allclose(off_diagonal, 1 / (q * (q - 1)), atol=0.01)  # 0.05 each, sd 0.0015
 # ------------------------------------------------------------------ TD-MPC2 layers
 def test_normed_linear_is_linear_layernorm_mish():
     layer = NormedLinear(16)
