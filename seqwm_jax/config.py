@@ -100,11 +100,13 @@ class WorldModelConfig:
     need the value they were trained with; a saved config.json from before this field
     existed loads as 1, what it trained with (``train.config_from_json``)."""
 
-    layer_norm: LayerNormForm = "fast"
-    """How every LayerNorm computes its variance; the same function either way. 'fast':
-    flax's ``E[x²] − E[x]²``. 'two_pass': ``mean((x − μ)²)``, scaled after normalising, the
-    form XLA's GPU normalisation fusion can match (one kernel per LayerNorm instead of three,
-    predicted in docs/PERFORMANCE.md, not yet measured). The parameters are the same."""
+    layer_norm: LayerNormForm = "two_pass"
+    """How every LayerNorm computes its variance; the same function and parameters either
+    way. 'two_pass': ``mean((x − μ)²)``, scaled after normalising, the form XLA's GPU
+    normalisation fusion matches (H200: the planner's step launches 1,142 kernels instead of
+    1,426 and takes 5.59 instead of 6.64 ms, docs/PERFORMANCE.md). 'fast': flax's
+    ``E[x²] − E[x]²`` (three kernels per LayerNorm on the GPU); a saved config.json from
+    before this field existed loads as 'fast', what it trained with."""
 
     split_first_layer: bool = False
     """Every network's first layer as one matmul per input (``z``, ``a``, the message

@@ -46,8 +46,9 @@ def test_valid_overrides_land_in_a_new_frozen_config():
 
 
 def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
-    """A run saved before ``input_pad_multiple`` existed trained unpadded networks, so loading
-    its config.json gives 1, not today's default; a saved value is kept."""
+    """A run saved before ``input_pad_multiple`` (``layer_norm``) existed trained unpadded
+    networks (flax's LayerNorm), so loading its config.json gives 1 ('fast'), not today's
+    default; a saved value is kept."""
     from seqwm_jax.train import config_from_json, config_to_json
 
     saved = config_to_json(preset("smoke"))
@@ -55,3 +56,6 @@ def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
     del saved["model"]["input_pad_multiple"]
     assert preset("smoke").model.input_pad_multiple == 8
     assert config_from_json(saved).model.input_pad_multiple == 1
+    del saved["model"]["layer_norm"]
+    assert preset("smoke").model.layer_norm == "two_pass"
+    assert config_from_json(saved).model.layer_norm == "fast"
