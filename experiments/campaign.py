@@ -73,8 +73,9 @@ JOBS = {
     "pushbox_n3": Job("pushbox", 3_000_000, options=("--update.n-step", "3")),
     # n = 20 with TD(0.8) targets: on the smoke preset as good as n = 3 on PushBox (tenth session).
     "pushbox_l08": Job("pushbox", 3_000_000, options=("--update.td-lambda", "0.8")),
-    # Unpadded network inputs, as every run before the twenty-third session (the default pads
+    # Unpadded network inputs (every run before the twenty-third session was; the default pads
     # them to multiples of 8: the same function, faster GPU matmuls, docs/PERFORMANCE.md).
+    # The padding arm against "gate"; both use today's default LayerNorm.
     "gate_pad1": Job("gate", 1_000_000, options=("--model.input-pad-multiple", "1")),
     # Three more seeds per mode for the DecWM comparison (root seed 1: seeds 1.0-1.2), which
     # separated the modes over seeds 0.0-0.2, not yet significantly (twenty-third session).

@@ -304,7 +304,7 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     crit_k = crit["kernel"]                                         # (2, in, mlp)
     crit_b = jnp.einsum("m,qmo->qo", e[-1], crit_k[:, za: za + msg]) + crit["bias"]
     critic = _replace_first_dense(critic, crit_path, _kernel_rows(crit_k, 0, za, m), crit_b)
-    two_heads = wm._critic.clone(num=2)  # noqa: SLF001 - the Ensemble definition, 2 members
+    two_heads = wm._critic_pair  # noqa: SLF001 - the critic's Ensemble with 2 members
 
     def q(z, a):
         return wm.to_scalar(two_heads.apply({"params": critic}, concat(z, a)))

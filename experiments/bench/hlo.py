@@ -70,6 +70,14 @@ def _branches(line: str) -> list[str]:
     return re.findall(r"(?:true|false)_computation=%?([\w.\-]+)", line)
 
 
+def _loop(line: str) -> tuple[str, int | None]:
+    """A ``while`` instruction's body computation and its known trip count (None if XLA
+    does not know it)."""
+    body = re.search(r"body=%?([\w.\-]+)", line).group(1)
+    trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+    return body, int(trip.group(1)) if trip else None
+
+
 def _walk(comps: dict[str, list[str]], name: str, trips: int, visit: Visit,
           total: collections.Counter, pick=max, enter_fusions: bool = True) -> None:
     """Calls ``visit(line, shapes, trips, total)`` for every instruction that runs, loops and
@@ -79,10 +87,8 @@ def _walk(comps: dict[str, list[str]], name: str, trips: int, visit: Visit,
     shapes = {m.group(1): _dims(m.group(2)) for m in map(_SHAPE.match, lines) if m}
     for line in lines:
         if " while(" in line:
-            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
-            body = re.search(r"body=%?([\w.\-]+)", line).group(1)
-            _walk(comps, body, trips * (int(trip.group(1)) if trip else 1), visit, total,
-                  pick, enter_fusions)
+            body, trip = _loop(line)
+            _walk(comps, body, trips * (trip or 1), visit, total, pick, enter_fusions)
         elif " conditional(" in line:
             costs = []
             for branch in _branches(line):
@@ -213,11 +219,10 @@ def loop_census(hlo_text: str) -> list[dict]:
         for line in comps[todo.pop(0)]:
             if " while(" not in line:
                 continue
-            body = re.search(r"body=%?([\w.\-]+)", line).group(1)
-            trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+            body, trip = _loop(line)
             kinds = collections.Counter(kernel_kind(x) for x in comps[body]
                                         if " while(" not in x and not _FREE.search(x))
-            loops.append({"body": body, "trips": int(trip.group(1)) if trip else None,
+            loops.append({"body": body, "trips": trip,
                           "per_trip": sum(kinds.values()), "kinds": dict(kinds)})
             todo.append(body)
     return loops
