@@ -85,8 +85,12 @@ def test_kernel_kinds_of_gpu_instructions():
     assert kernel_kind('%gemm_fusion_dot.3 = f32[8,8]{1,0} fusion(%a, %b), kind=kCustom') == "gemm"
     assert kernel_kind('%c.1 = (f32[8,8]{1,0}, s8[4]{0}) custom-call(%a, %b), '
                        'custom_call_target="__cublas$gemm"') == "gemm"
-    assert kernel_kind('%triton_softmax.2 = f32[8,8]{1,0} fusion(%g), kind=kCustom') \
-        == "normalization"
+    assert kernel_kind('%triton_softmax.2 = f32[8,8]{1,0} fusion(%g), kind=kCustom') == "triton"
+    assert kernel_kind('%fusion.338 = f32[536]{0} fusion(%a, %gemm_fusion_dot.34), kind=kCustom, '
+                       'backend_config={"fusion_backend_config":{"kind":"__triton"}}') == "triton"
+    assert kernel_kind('%gemm_fusion_dot.5 = f32[8,8]{1,0} fusion(%a, %b), kind=kCustom, '
+                       'backend_config={"fusion_backend_config":{"kind":"__triton_gemm"}}') \
+        == "gemm"
     assert kernel_kind('%input_reduce_fusion = f32[8]{0} fusion(%gemm_fusion_dot.3), '
                        'kind=kInput') == "reduce"  # an operand's name does not decide
     assert kernel_kind('%loop_rsqrt_fusion = f32[8]{0} fusion(%r), kind=kLoop') == "elementwise"

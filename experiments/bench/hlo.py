@@ -16,7 +16,7 @@ around it; fusions are entered, and of a ``conditional`` only the costliest bran
   executes per call, a compile-time proxy of its kernels (``experiments.bench.attribute``
   counts the real ones in a GPU trace).
 - :func:`loop_census` and :func:`kernel_kind`: per ``while`` loop of a GPU program, its trip
-  count and what one trip launches (GEMMs, Triton normalisation fusions, reductions,
+  count and what one trip launches (GEMMs, Triton fusions, reductions,
   elementwise fusions, copies), the anatomy of an MPPI iteration in docs/PERFORMANCE.md.
 
     compiled = jax.jit(f).lower(*args).compile()
@@ -192,14 +192,17 @@ def census(hlo_text: str, scopes: Sequence[str]) -> dict[str, int]:
 
 def kernel_kind(line: str) -> str:
     """What a top-level GPU instruction launches: ``gemm`` (a cuBLAS call or a GEMM fusion),
-    ``normalization`` (XLA's Triton row-normalisation fusions, e.g. softmax), ``reduce``
-    (an input fusion: a reduction and what it fused), ``elementwise`` (a loop fusion),
-    ``copy`` or ``other`` (slices, gathers, sorts, scatters...)."""
+    ``triton`` (XLA's block-level Triton fusions: row normalisations such as softmax or a
+    LayerNorm, and reductions it emits through Triton), ``reduce`` (an input fusion: a
+    reduction and what it fused), ``elementwise`` (a loop fusion), ``copy`` or ``other``
+    (slices, gathers, sorts, scatters...)."""
     name = _name(line)
     if 'custom_call_target="__cublas' in line or name.startswith("gemm_fusion"):
         return "gemm"
-    if name.startswith("triton_softmax"):
-        return "normalization"
+    # By the backend, not the name: the softmax rewriter's fusions are named triton_softmax,
+    # but those XLA makes of a two-pass LayerNorm or a reduction keep names like fusion.338.
+    if name.startswith("triton_softmax") or '"kind":"__triton"' in line:
+        return "triton"
     if "kind=kInput" in line:
         return "reduce"
     if "kind=kLoop" in line:
