@@ -21,6 +21,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 
 import envs_mjx
 from experiments.bench import provenance
@@ -113,28 +114,25 @@ def main(argv: list[str] | None = None) -> dict:
              f"{'ms/step':>9s} {'compile s':>9s}"
     print(f"device: {dev.device_kind} ({jax.default_backend()}, {os.cpu_count()} CPUs)")
     print(header)
-    results = []
-    for task in tasks:
-        for batch in sizes:
-            r = bench_one(task, batch, args.steps, args.repeats, overrides)
-            results.append(r)
-            print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
-                  f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
-                  f"{r['first_call_s']:9.1f}", flush=True)
-
-    import mujoco
-
     report = {
         "benchmark": "envs_mjx env step throughput (auto-reset, random actions, lax.scan)",
         **provenance(),
         "cpu_count": os.cpu_count(),
         "mujoco_version": mujoco.__version__,
-        "results": results,
+        "results": [],
     }
+    for task in tasks:
+        for batch in sizes:
+            r = bench_one(task, batch, args.steps, args.repeats, overrides)
+            report["results"].append(r)
+            print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
+                  f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
+                  f"{r['first_call_s']:9.1f}", flush=True)
+            if args.out:  # after every row: a run cut by its call's time limit keeps rows
+                os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+                with open(args.out, "w") as f:
+                    json.dump(report, f, indent=2)
     if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(report, f, indent=2)
         print(f"wrote {args.out}")
     return report
 
