@@ -6,7 +6,9 @@
 Each measurement jits ``lax.scan`` over ``--steps`` control steps of ``vmap(env.step)`` (the
 auto-reset env, random actions drawn inside the scan, so nothing leaves the device), runs it
 once to compile and warm up, then reports the median of ``--repeats`` timed runs (each ended by
-``block_until_ready``). Writes a JSON with the device, versions, date and commit to ``--out``.
+``block_until_ready``). The floor beside each row: every physics substep reads and writes each
+env's ``mjx.Data`` once, at the copy bandwidth measured at the start. Writes a JSON with the
+device, versions, date and commit to ``--out``.
 """
 
 from __future__ import annotations
@@ -53,7 +55,29 @@ def make_rollout(env, batch: int, steps: int):
     return rollout
 
 
-def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict) -> dict:
+def data_bytes_per_env(data, batch: int) -> int:
+    """Bytes of one env's ``mjx.Data`` (every array leaf of the batched data over ``batch``):
+    what a substep must at least read and write once, the memory floor's unit."""
+    leaves = [x for x in jax.tree_util.tree_leaves(data) if hasattr(x, "nbytes")]
+    return sum(int(x.nbytes) for x in leaves) // batch
+
+
+def measured_bandwidth(num_floats: int) -> float:
+    """The device's copy bandwidth, bytes/s: ``x + 1`` reads and writes ``num_floats``
+    float32s (median of 5 after a warm-up)."""
+    x = jnp.zeros((num_floats,), jnp.float32)
+    f = jax.jit(lambda a: a + 1.0)
+    jax.block_until_ready(f(x))
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(x))
+        times.append(time.perf_counter() - t0)
+    return 2 * 4 * num_floats / statistics.median(times)
+
+
+def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict,
+              bandwidth: float) -> dict:
     env = envs_mjx.make(task, **overrides)
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     rollout = make_rollout(env, batch, steps)
@@ -67,6 +91,9 @@ def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict) 
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
     env_steps = batch * steps / med
+    data_bytes = data_bytes_per_env(state.data, batch)
+    # Floor: every substep reads and writes each env's mjx.Data once at the measured rate.
+    floor_s = 2 * env.n_substeps * batch * data_bytes / bandwidth
     return {
         "task": task,
         "batch": batch,
@@ -80,6 +107,9 @@ def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict) 
         "ms_per_batched_step": 1e3 * med / steps,
         "first_call_s": compile_s,
         "substeps": env.n_substeps,
+        "data_bytes_per_env": data_bytes,
+        "memory_floor_ms_per_batched_step": 1e3 * floor_s,
+        "measured_over_floor": med / steps / floor_s,
         "overrides": {k: repr(v) for k, v in overrides.items()},
     }
 
@@ -111,22 +141,26 @@ def main(argv: list[str] | None = None) -> dict:
 
     dev = jax.devices()[0]
     header = f"{'task':10s} {'batch':>6s} {'env steps/s':>12s} {'agent steps/s':>14s} " \
-             f"{'ms/step':>9s} {'compile s':>9s}"
+             f"{'ms/step':>9s} {'floor ms':>9s} {'compile s':>9s}"
     print(f"device: {dev.device_kind} ({jax.default_backend()}, {os.cpu_count()} CPUs)")
+    bandwidth = measured_bandwidth(2**28 if on_gpu else 2**22)
+    print(f"copy bandwidth {bandwidth / 1e9:.0f} GB/s")
     print(header)
     report = {
         "benchmark": "envs_mjx env step throughput (auto-reset, random actions, lax.scan)",
         **provenance(),
         "cpu_count": os.cpu_count(),
         "mujoco_version": mujoco.__version__,
+        "copy_bandwidth_bytes_per_s": bandwidth,
         "results": [],
     }
     for task in tasks:
         for batch in sizes:
-            r = bench_one(task, batch, args.steps, args.repeats, overrides)
+            r = bench_one(task, batch, args.steps, args.repeats, overrides, bandwidth)
             report["results"].append(r)
             print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
                   f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
+                  f"{r['memory_floor_ms_per_batched_step']:9.3f} "
                   f"{r['first_call_s']:9.1f}", flush=True)
             if args.out:  # after every row: a run cut by its call's time limit keeps rows
                 os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
