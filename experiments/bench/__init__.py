@@ -5,8 +5,12 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import os
+import statistics
 import subprocess
+import time
 from typing import Any
+
+import jax
 
 CODE_PATHS = ("seqwm_jax", "envs_mjx", "experiments/bench")
 """What a benchmark's figures depend on: a change there marks the commit ``+dirty``."""
@@ -63,3 +67,16 @@ def model_overrides(variant: ModelVariant) -> dict[str, Any]:
 def variant_label(variant: ModelVariant) -> str:
     """The variant as written on the command line (``'default'`` for no overrides)."""
     return ",".join(f"{k}={v}" for k, v in variant) or "default"
+
+
+def median_ms(fn, carry, reps: int, warmup: int = 1) -> tuple[float, Any]:
+    """Median wall time (ms) of ``carry = fn(carry)`` over ``reps`` calls after ``warmup``
+    (the first compiles), each waited on; and the last carry."""
+    for _ in range(warmup):
+        carry = jax.block_until_ready(fn(carry))
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        carry = jax.block_until_ready(fn(carry))
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times), carry

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import mujoco
 
 import envs_mjx
-from experiments.bench import provenance
+from experiments.bench import median_ms, provenance
 
 
 def _parse_value(text: str) -> Any:
@@ -67,13 +67,8 @@ def measured_bandwidth(num_floats: int) -> float:
     float32s (median of 5 after a warm-up)."""
     x = jnp.zeros((num_floats,), jnp.float32)
     f = jax.jit(lambda a: a + 1.0)
-    jax.block_until_ready(f(x))
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(x))
-        times.append(time.perf_counter() - t0)
-    return 2 * 4 * num_floats / statistics.median(times)
+    ms, _ = median_ms(lambda _: f(x), None, reps=5)
+    return 2 * 4 * num_floats / (ms * 1e-3)
 
 
 def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict,

@@ -19,13 +19,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
-from experiments.bench import provenance
+from experiments.bench import median_ms, provenance
 from seqwm_jax.networks import pad_features, padding, zero_pad
 
 # (name, rows M, input width K, output width N) at paper sizes, 2 agents, obs 25, A = 3.
@@ -51,16 +49,6 @@ def _product(form: str, multiple: int):
     return jax.jit(run)
 
 
-def _median_ms(fn, args, reps: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
 def bench_shape(m: int, k: int, n: int, multiples: list[int], reps: int) -> list[dict]:
     """One row per (form, multiple): median ms and TFLOP/s of the unpadded product's FLOPs."""
     keys = jax.random.split(jax.random.key(m + k + n), 3)
@@ -78,7 +66,7 @@ def bench_shape(m: int, k: int, n: int, multiples: list[int], reps: int) -> list
                 else out
             reference = real if reference is None else reference
             error = float(jnp.linalg.norm(real - reference) / jnp.linalg.norm(reference))
-            ms = _median_ms(fn, (x, w, g), reps)
+            ms, _ = median_ms(lambda _, fn=fn: fn(x, w, g), None, reps)
             rows.append({"m": m, "k": k, "n": n, "form": form, "multiple": multiple,
                          "k_padded": k + padding(k, multiple), "ms": ms,
                          "tflops": 2 * m * k * n / (ms * 1e-3) / 1e12,

@@ -30,14 +30,13 @@ import argparse
 import dataclasses
 import json
 import os
-import statistics
 import time
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 
-from experiments.bench import ModelVariant, model_variant, provenance, variant_label
+from experiments.bench import ModelVariant, median_ms, model_variant, provenance, variant_label
 from experiments.bench.attribute import attribute_dir
 from experiments.bench.trace import describe, trace_calls
 from seqwm_jax.config import PlannerConfig, WorldModelConfig
@@ -112,18 +111,6 @@ def make_params(wm: WorldModel, key: jax.Array):
         return jax.tree.unflatten(tree, leaves)
 
     return init(key)
-
-
-def _median_ms(fn, carry, reps: int, warmup: int):
-    """Median wall time (ms) of ``carry = fn(carry)``, each call waited on."""
-    for _ in range(warmup):
-        carry = jax.block_until_ready(fn(carry))
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        carry = jax.block_until_ready(fn(carry))
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times), carry
 
 
 PROFILED_CALLS = 10
@@ -226,7 +213,7 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
     start = time.perf_counter()
     carry = jax.block_until_ready(call((state, jax.random.key(2), jnp.zeros(()))))
     compile_s = time.perf_counter() - start  # ~0 when an earlier section compiled it
-    ms, carry = _median_ms(call, carry, args.reps, args.warmup)
+    ms, carry = median_ms(call, carry, args.reps, args.warmup)
     mean_iters = float(carry[2]) / (1 + args.warmup + args.reps)  # over every call made
     flops = team_step_flops(wm.cfg, wm.spec, pcfg, mean_iters)
     steps_per_s = b / (ms * 1e-3)
@@ -261,7 +248,7 @@ def matmul_tflops(size: int, reps: int = 10) -> float:
     """The device's measured fp32 (default precision) matmul rate, TFLOP/s."""
     x = jax.random.normal(jax.random.key(0), (size, size))
     f = jax.jit(lambda a: a @ a)
-    ms, _ = _median_ms(lambda c: f(x), None, reps, 2)
+    ms, _ = median_ms(lambda c: f(x), None, reps, 2)
     return 2 * size**3 / (ms * 1e-3) / 1e12
 
 
