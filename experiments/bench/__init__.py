@@ -10,8 +10,6 @@ import subprocess
 import time
 from typing import Any
 
-import jax
-
 CODE_PATHS = ("seqwm_jax", "envs_mjx", "experiments/bench")
 """What a benchmark's figures depend on: a change there marks the commit ``+dirty``."""
 
@@ -72,6 +70,8 @@ def variant_label(variant: ModelVariant) -> str:
 def median_ms(fn, carry, reps: int, warmup: int = 1) -> tuple[float, Any]:
     """Median wall time (ms) of ``carry = fn(carry)`` over ``reps`` calls after ``warmup``
     (the first compiles), each waited on; and the last carry."""
+    import jax  # as in provenance: importing the package (hlo, xla_flags) needs no jax
+
     for _ in range(warmup):
         carry = jax.block_until_ready(fn(carry))
     times = []
