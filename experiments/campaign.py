@@ -81,6 +81,10 @@ JOBS = {
     # separated the modes over seeds 0.0-0.2, not yet significantly (twenty-third session).
     "gate_s1": Job("gate", 1_000_000, options=("--seed", "1")),
     "gate_dec_s1": Job("gate", 1_000_000, message_mode="dec", options=("--seed", "1")),
+    # One seed to where gate_nstep20_h200_r2's three were solved (81,920 env steps, 479 s), in
+    # a third of a call: the GPU learning check of this code's defaults, and a trained team
+    # for --rollout and --sweep in the same call (a machine is not kept between calls).
+    "gate_1seed": Job("gate", 81_920, num_seeds=1),
     # Gate-5 with half of its 128 envs seeding one episode (300 steps) each with the scripted
     # queue: on the smoke preset 4 such successes made 3 robots learn, not 4 or 5 (13th session).
     "gate5_scriptseed": Job("gate5", 1_000_000, num_seeds=1,
@@ -174,18 +178,18 @@ def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_p
     return {name: p.returncode for name, (p, _) in procs.items()}
 
 
-def record_rollouts(names: Sequence[str], root: str, deadline: float) -> None:
-    """Two evaluation episodes of seed 0 of each named job, saved next to its run (as
-    ``rollout.npz``); the jobs' recordings run side by side (each compiles its own episode)
-    and any still running at ``deadline`` (a ``time.time()``) is stopped."""
+def after_training(names: Sequence[str], root: str, stage: str, args: Sequence[str],
+                   deadline: float) -> None:
+    """Runs ``python -m stage RUN_DIR *args`` on the trained run of each named job, side by
+    side; any still running at ``deadline`` (a ``time.time()``) is stopped (both stages save
+    what they measured as they go)."""
     procs = {}
     for name in names:
         run_dir, _ = resumable_run(os.path.join(root, name), JOBS[name].task)
         if run_dir is None:
-            print(f"[campaign] rollout {name}: no checkpoint", flush=True)
+            print(f"[campaign] {stage} {name}: no checkpoint", flush=True)
             continue
-        cmd = [sys.executable, "-m", "experiments.rollout", run_dir, "--seed-index", "0",
-               "--episodes", "2"]
+        cmd = [sys.executable, "-m", stage, run_dir, *args]
         print(f"[campaign] {' '.join(cmd)}", flush=True)
         procs[name] = subprocess.Popen(cmd, env=_gpu_env(root))
     while any(p.poll() is None for p in procs.values()) and time.time() < deadline:
@@ -193,7 +197,18 @@ def record_rollouts(names: Sequence[str], root: str, deadline: float) -> None:
     for name, p in procs.items():
         if p.poll() is None:
             p.kill()
-            print(f"[campaign] rollout {name}: cut off at the deadline", flush=True)
+            print(f"[campaign] {stage} {name}: cut off at the deadline", flush=True)
+
+
+ROLLOUT_ARGS = ("--seed-index", "0", "--episodes", "2")
+"""``--rollout``: two evaluation episodes of seed 0, saved next to the run as ``rollout.npz``
+for rendering on the workstation (``experiments.rollout``)."""
+
+
+def sweep_args(thresholds: Sequence[str]) -> list[str]:
+    """``--sweep``: seed 0 evaluated at each KL threshold, nothing else
+    (``experiments.planner_sweep``, its JSON next to the run)."""
+    return ["--seed-index", "0", "--kl", *thresholds, "--drop", "--order"]
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -205,6 +220,14 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="jobs whose trained team is recorded after training")
     parser.add_argument("--rollout-s", type=float, default=90.0,
                         help="time kept for the rollouts (they run side by side)")
+    parser.add_argument("--sweep", nargs="*", default=[], choices=sorted(JOBS),
+                        help="jobs whose trained team is evaluated at each --sweep-kl "
+                             "threshold after the rollouts (the KL early stop's time and "
+                             "return, SPEC §5)")
+    parser.add_argument("--sweep-kl", nargs="+", default=["none", "0.5", "2", "5"])
+    parser.add_argument("--sweep-s", type=float, default=180.0,
+                        help="time kept for the sweeps (each threshold compiles its own "
+                             "evaluation)")
     parser.add_argument("--root", default="runs/gpu")
     parser.add_argument("--preset", default="default",
                         help="of new jobs (resumed ones keep theirs); 'smoke' tries it on a CPU")
@@ -218,11 +241,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = parser.parse_args(argv)
     start = time.time()
-    kept = args.margin_s + (args.rollout_s if args.rollout else 0.0)
+    kept = (args.margin_s + (args.rollout_s if args.rollout else 0.0)
+            + (args.sweep_s if args.sweep else 0.0))
     train_s = args.budget_s - kept
     if train_s <= 0:
-        raise ValueError(f"--budget-s {args.budget_s:g} leaves no time to train: the margin and "
-                         f"the rollouts keep {kept:g} s")
+        raise ValueError(f"--budget-s {args.budget_s:g} leaves no time to train: the margin, "
+                         f"the rollouts and the sweeps keep {kept:g} s")
     if args.dry_run:
         for name in args.jobs:
             print(" ".join(job_command(name, JOBS[name], args.root, train_s, args.preset)[0]))
@@ -231,8 +255,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     out_path = os.path.join(args.out, "results.tgz")
     codes = run_jobs(args.jobs, args.root, train_s, args.preset, out_path, args.pack_every)
     print(f"[campaign] return codes {codes} after {time.time() - start:.0f} s", flush=True)
+    deadline = start + args.budget_s - 15.0
     if args.rollout:
-        record_rollouts(args.rollout, args.root, start + args.budget_s - 15.0)
+        after_training(args.rollout, args.root, "experiments.rollout", ROLLOUT_ARGS,
+                       deadline - (args.sweep_s if args.sweep else 0.0))
+    if args.sweep:
+        after_training(args.sweep, args.root, "experiments.planner_sweep",
+                       sweep_args(args.sweep_kl), deadline)
     print(f"[campaign] packed {pack(args.root, out_path)} files into {out_path} after "
           f"{time.time() - start:.0f} s", flush=True)
 

@@ -142,7 +142,7 @@ def markdown(rows: list[dict], cols: list[str]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir")
     parser.add_argument("--seed-index", type=int, default=0)
@@ -157,7 +157,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="PlannerConfig overrides, one comma-separated set per variant")
     parser.add_argument("--reps", type=int, default=3, help="timed repeats per variant")
     parser.add_argument("--out", help="JSON path (default RUN_DIR/planner_sweep.json)")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(argv)
 
     cfg = load_config(args.run_dir)
     trainer = Trainer(cfg)

@@ -77,3 +77,29 @@ def test_pack_returns_the_curves_but_neither_checkpoints_nor_the_compile_cache(t
     assert "gpu/shepherd.log" in names
     assert any(n.endswith("seed0/eval.csv") for n in names)
     assert not any("checkpoints" in n or ".jax_cache" in n for n in names), names
+
+
+def test_the_sweep_stage_asks_planner_sweep_for_the_kl_thresholds_only():
+    from experiments.campaign import sweep_args
+    from experiments.planner_sweep import parse_args
+    args = parse_args(["RUN", *sweep_args(["none", "0.5"])])
+    assert args.kl == ["none", "0.5"] and args.drop == [] and args.order == []
+    assert args.seed_index == 0
+
+
+def test_a_stage_after_training_gets_the_jobs_run_and_is_stopped_at_the_deadline(
+        tmp_path, monkeypatch):
+    import time
+
+    from experiments.campaign import after_training
+    (tmp_path / "stage_probe.py").write_text(
+        "import sys, time\n"
+        "open(sys.argv[1] + '/argv.txt', 'w').write(' '.join(sys.argv[1:]))\n"
+        "time.sleep(60)\n")
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    root = str(tmp_path / "runs")
+    run_dir = _run(root, "gate", "20261220-100000", 1_280)
+    start = time.time()
+    after_training(["gate", "shepherd"], root, "stage_probe", ["--kl", "none"], start + 3.0)
+    assert time.time() - start < 20  # killed, not waited for
+    assert open(os.path.join(run_dir, "argv.txt")).read() == f"{run_dir} --kl none"
