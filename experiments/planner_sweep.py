@@ -13,7 +13,9 @@ agent order, once per variant of the planner config:
   messages at all (DecWM's input at test time, with the SeqWM-trained models);
 * ``order``: the fixed agent order against the reversed one (who gives way to whom);
 * ``variants``: any PlannerConfig fields, e.g. ``--variants num_samples=512,iterations=6``
-  (more search than the team was trained with: does a better plan exist in its own model?).
+  (more search than the team was trained with: does a better plan exist in its own model?),
+  timed like the thresholds (``iterations=6,kl_threshold=2``: the early stop at the paper's
+  K = 6 on a team trained with fewer iterations).
 
 Every variant uses the same episodes (same reset and planner keys). Writes a JSON record and
 prints markdown tables.
@@ -192,7 +194,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         order = list(range(n)) if name == "fixed" else list(range(n))[::-1]
         save("order", {"order": name, **run({}, reps=0, order=order)})
     for text in args.variants:
-        save("variants", {"variant": text, **run(parse_variant(text, cfg.planner), reps=0)})
+        save("variants", {"variant": text, **run(parse_variant(text, cfg.planner),
+                                                 reps=args.reps)})
     print(f"\n{cfg.task}, run {args.seed_index}, {env_steps} env steps, {args.episodes} "
           f"episodes, {record['device']}\n")
     print(markdown(record["kl"], ["kl_threshold", "iterations_per_agent_step",
@@ -203,8 +206,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(markdown(record["order"], ["order", "success", "return", "length"]))
     if record["variants"]:
         print()
-        print(markdown(record["variants"], ["variant", "iterations_per_agent_step", "success",
-                                            "return"]))
+        print(markdown(record["variants"], ["variant", "iterations_per_agent_step",
+                                            "ms_per_control_step", "success", "return"]))
 
 
 if __name__ == "__main__":
