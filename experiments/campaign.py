@@ -18,12 +18,16 @@ however, keeps the git-ignored ``runs/`` between calls. So each call of this scr
    logs, learning curves, JSON records, rollouts; never checkpoints nor the compile cache) into
    ``OUT/results.tgz``, so a call cut off mid-way still returns its curves;
 4. records ``--rollout`` jobs' trained teams (``experiments.rollout``, 2 episodes of seed 0)
-   for rendering on the workstation.
+   for rendering on the workstation;
+5. evaluates ``--sweep`` jobs' trained teams at each ``--sweep-kl`` threshold
+   (``experiments.planner_sweep``: the KL early stop's time and return), in the same call,
+   since the next call may find another machine.
 
 The compile cache (``ROOT/.jax_cache``) is shared by the jobs and kept between calls, so a
 resumed job loads its compiled iteration instead of compiling it again (60-110 s on a GPU).
 
     python -m experiments.campaign --budget-s 540 --jobs gate shepherd [--rollout shepherd]
+        [--sweep shepherd --sweep-kl none 0.5 2 5]
         [--root runs/gpu] [--out $OUT] [--preset default] [--dry-run]
 
 Each job is the default preset with a 300k-transition buffer per seed (``JOBS`` below); the
