@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import gzip
+import math
 import os
 import sys
 import time
@@ -115,7 +116,10 @@ class Logger:
         row = {"env_steps": env_steps, "time_s": time.time() - self.start, **scalars}
         self.metrics.write(row)
         for key, value in scalars.items():
-            self.tb.add_scalar(key, value, env_steps)
+            # An iteration in which no episode ended has NaN episode means: the CSV keeps
+            # them, TensorBoard gets a gap (tensorboardX would warn on every one).
+            if math.isfinite(value):
+                self.tb.add_scalar(key, value, env_steps)
         if any(k.startswith("eval/") for k in scalars):
             self.last_eval = {k: v for k, v in scalars.items() if k.startswith("eval/")}
             self.evals.write({"env_steps": env_steps, "time_s": row["time_s"], **self.last_eval})

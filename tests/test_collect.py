@@ -1,4 +1,4 @@
-"""experiments/collect.py and the logger's number format: what a committed setting holds."""
+"""experiments/collect.py and the logger's output: what a committed setting holds."""
 
 import math
 import os
@@ -8,7 +8,7 @@ import pytest
 
 from experiments import collect
 from experiments import results_table as rt
-from seqwm_jax.logger import CsvLog, format_cell, read_csv
+from seqwm_jax.logger import CsvLog, Logger, format_cell, read_csv
 
 
 def test_format_cell_writes_integers_exactly_and_float32_to_7_digits():
@@ -75,6 +75,16 @@ def test_logger_rows_need_no_reformatting(tmp_path):
         text = f.read()
     assert text == "env_steps,time_s,loss\r\n80,101.7632,0.1\r\n"
     assert collect.reformatted(text) == text
+
+
+def test_logger_keeps_nan_episode_means_in_the_csv_and_out_of_tensorboard(tmp_path, caplog):
+    # No episode ended in the iteration: its episode means are NaN.
+    log = Logger(str(tmp_path), total_env_steps=100, progress=False)
+    log.log(10, {"loss": 0.5, "episode_return": float("nan")})
+    log.close()
+    assert "NaN or Inf" not in caplog.text
+    (row,) = read_csv(str(tmp_path / "metrics.csv"))
+    assert row["loss"] == 0.5 and np.isnan(row["episode_return"])
 
 
 def test_a_one_seed_run_is_filed_as_seed0(tmp_path):
