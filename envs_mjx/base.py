@@ -190,8 +190,9 @@ class MultiAgentEnv:
         self.sys = self.mjx_model
         self._bind_model(self.mj_model)
         self._data0 = mjx.make_data(self.mj_model)
-        key = jax.random.PRNGKey(0)
-        self.obs_size = int(jax.eval_shape(self.reset, key).obs.shape[-1])
+        # Shapes only: the reset without its closing kinematics traces ~2x faster (hand tasks).
+        obs = jax.eval_shape(lambda k: self._reset(k, kinematics=False).obs, jax.random.PRNGKey(0))
+        self.obs_size = int(obs.shape[-1])
 
     def _finalize_model(self, m: mujoco.MjModel) -> mujoco.MjModel:
         """Hook: edits of the compiled model that MjSpec cannot express (default: none)."""
