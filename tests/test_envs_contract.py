@@ -54,9 +54,10 @@ def _actions(env, key, batch=(BATCH,)):
 
 
 def _finite(tree) -> bool:
-    leaves = [x for x in jax.tree_util.tree_leaves(tree)
+    # On the host: eagerly, jnp compiled an isfinite and a reduction per leaf shape.
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)
               if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)]
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    return all(bool(np.isfinite(x).all()) for x in leaves)
 
 
 @pytest.mark.slow

@@ -164,16 +164,19 @@ def test_mixed_seed_policy_plays_the_queue_in_its_share_of_the_envs(gate):
     from experiments.scripted_seeding import mixed_seed_policy
 
     env, reset, _ = gate
-    states = jax.tree.map(lambda *xs: jnp.stack(xs), *[reset(jax.random.PRNGKey(k))
-                                                       for k in range(4)])
+    # Host-side stacking and slicing, and every policy jitted: eager jnp ops here compiled
+    # ~200 small programs (5 s on 2 cores).
+    states = jax.tree.map(lambda *xs: np.stack(xs), *[reset(jax.random.PRNGKey(k))
+                                                      for k in range(4)])
     policy = jax.jit(mixed_seed_policy(env, 0.5))
     actions = np.asarray(policy(states, jax.random.PRNGKey(1)))
-    queue = np.asarray(scripted_gate.scripted(env, jax.tree.map(lambda x: x[0], states)))
+    first = jax.tree.map(lambda x: x[0], states)
+    queue = np.asarray(jax.jit(lambda s: scripted_gate.scripted(env, s))(first))
     assert actions.shape == (4, env.num_agents, 3)
     np.testing.assert_allclose(actions[:2], np.stack([queue, queue]), atol=1e-6)
     assert np.abs(actions[2:] - queue).max() > 0.1 and np.abs(actions).max() <= 1.0
     uniform = jax.random.uniform(jax.random.PRNGKey(1), actions.shape, minval=-1.0, maxval=1.0)
-    none_scripted = mixed_seed_policy(env, 0.0)(states, jax.random.PRNGKey(1))
+    none_scripted = jax.jit(mixed_seed_policy(env, 0.0))(states, jax.random.PRNGKey(1))
     np.testing.assert_allclose(np.asarray(none_scripted), np.asarray(uniform))
 
 

@@ -31,6 +31,10 @@ def cfg(tmp_path_factory):
         # The toy's 25-step episodes would cut nearly every 20-step target (the default) short
         # at the time-out; the learning check is calibrated with one-step targets.
         "update.n_step": 1,
+        # Half the smoke planner's samples: planning is ~70% of a training iteration on 2
+        # cores (1.4 of 2.0 s). Both seeds still reach success 1.0 (returns 14.1 / 15.8,
+        # against 17.3 / 17.4 with 64 samples and 16 elites; a random team's is -20.9).
+        "planner.num_samples": 32, "planner.num_elites": 8,
     })
 
 
@@ -105,7 +109,8 @@ def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
     run_dir = stopped["run_dir"]
     restored, meta = checkpoint.restore(run_dir, stopped["state"])
     assert meta["iteration"] == 12
-    same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), restored, stopped["state"])
+    # Compared on the host (np): eager jnp compiled a program per leaf shape.
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), restored, stopped["state"])
     assert all(jax.tree.leaves(same)), "the checkpoint does not hold the full state"
     clock_at_stop = read_csv(os.path.join(run_dir, "seed0", "metrics.csv"))[-1]["time_s"]
     resumed = train(short, resume=run_dir, trainer=trainer, progress=False)
@@ -115,9 +120,12 @@ def test_kill_and_resume_matches_an_uninterrupted_run(cfg, trainer):
     a, b = resumed["state"], uninterrupted["state"]
     assert int(a.env_steps[0]) == int(b.env_steps[0]) == total
     assert int(a.iteration[0]) == trainer.seed_iters + trainer.pretrain_iters + 1
+
+    def gap(x, y):  # on the host, as above
+        return float(np.max(np.abs(np.float64(x) - np.float64(y)), initial=0.0))
+
     for part in ("agent", "buffer"):
-        diff = jax.tree.map(lambda x, y: float(jnp.max(jnp.abs(x - y))), getattr(a, part),
-                            getattr(b, part))
+        diff = jax.tree.map(gap, getattr(a, part), getattr(b, part))
         assert max(jax.tree.leaves(diff)) < 1e-5, part
     assert resumed["eval/return"] == uninterrupted["eval/return"]
 

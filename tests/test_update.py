@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FAST_COMPILE
 
 from seqwm_jax import agent as A
 from seqwm_jax import losses
@@ -88,8 +89,15 @@ def batch():
     return simulate(np.random.default_rng(0), UCFG.batch_size)
 
 
+# For programs that a test runs a few times: compiled without backend optimisation (3.5 s
+# instead of 14 s on 2 cores, each run 4x slower). The seq / dec / cen programs of UCFG, which
+# the Fig. 6 test runs 300 times each, are the library's `update`.
+fast_update = jax.jit(A.update.__wrapped__, static_argnums=(0, 1), compiler_options=FAST_COMPILE)
+
+
 def run(mode: str, state, batch, key, ucfg: UpdateConfig = UCFG):
-    return A.update(world_model(mode), ucfg, state, batch, key)
+    update = A.update if ucfg == UCFG else fast_update
+    return update(world_model(mode), ucfg, state, batch, key)
 
 
 def agent_slice(tree, i):
@@ -99,6 +107,14 @@ def agent_slice(tree, i):
 def trees_equal(a, b) -> bool:
     return all(np.array_equal(x, y)
                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+def _scale_row(x, i: int, factor: float) -> np.ndarray:
+    """``x`` with row ``i`` (agent i's slice) times ``factor``, on the host: an eager
+    ``.at[i].multiply`` compiles a scatter per leaf shape."""
+    y = np.array(x)
+    y[i] *= factor
+    return y
 
 
 def key_with_first_agent(first: int) -> jax.Array:
@@ -317,7 +333,7 @@ def test_an_agent_update_sees_only_its_predecessors(state0, batch):
     # Agent 1's observations and actions from another batch, agent 0's (and the reward) kept.
     swapped = batch.replace(obs=batch.obs.at[:, :, 1].set(other.obs[:, :, 1]),
                             action=batch.action.at[:, :, 1].set(other.action[:, :, 1]))
-    bumped = state0.replace(params=jax.tree.map(lambda x: x.at[1].multiply(1.1), state0.params))
+    bumped = state0.replace(params=jax.tree.map(lambda x: _scale_row(x, 1, 1.1), state0.params))
     for first, mode, same in [(0, "seq", True), (1, "seq", False), (1, "dec", True)]:
         key = key_with_first_agent(first)
         base, m = run(mode, state0, batch, key)
@@ -427,7 +443,7 @@ def test_split_first_layers_give_the_same_update(state0, batch):
     split = WorldModel(dataclasses.replace(model_cfg("seq"), split_first_layer=True), SPEC)
     key = jax.random.key(3)
     want, want_m = run("seq", state0, batch, key)
-    got, got_m = A.update(split, UCFG, state0, batch, key)
+    got, got_m = fast_update(split, UCFG, state0, batch, key)
     for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss"):
         np.testing.assert_allclose(got_m[name], want_m[name], rtol=1e-4, atol=1e-6)
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params), strict=True):

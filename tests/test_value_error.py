@@ -75,6 +75,14 @@ def test_reward_error_is_against_the_kept_rewards():
     assert spread == pytest.approx(0.3)
 
 
+def _perturbed(params, seed: int, scale: float):
+    """Every leaf plus ``scale`` times standard normal noise, drawn on the host: with
+    jax.random each leaf shape compiled its own sampler (17 programs, 12 s on 2 cores)."""
+    rng = np.random.default_rng(seed)
+    noise = lambda x: np.float32(scale) * rng.standard_normal(x.shape, np.float32)  # noqa: E731
+    return jax.tree.map(lambda x: np.asarray(x) + noise(x), params)
+
+
 def test_step_predictions_are_those_of_each_step_alone():
     # One horizon-1 window per executed step: a step's Q and R̂ must not depend on which other steps
     # share the batch (a reshaping mistake would mix steps, episodes or agents). Two batches of
@@ -83,10 +91,7 @@ def test_step_predictions_are_those_of_each_step_alone():
     cfg = preset("smoke")
     wm, agent = make_agent(cfg, spec, jax.random.key(0))
     # A fresh critic's output layer is zero (Q = 0 everywhere): shift every parameter.
-    leaves, treedef = jax.tree.flatten(agent.params)
-    noise = [0.1 * jax.random.normal(k, x.shape)
-             for k, x in zip(jax.random.split(jax.random.key(2), len(leaves)), leaves, strict=True)]
-    params = jax.tree.unflatten(treedef, [x + n for x, n in zip(leaves, noise, strict=True)])
+    params = _perturbed(agent.params, 2, 0.1)
     e, t, key = 2, 3, jax.random.key(1)
     steps, others = _random_steps(jax.random.key(3), e, t), _random_steps(jax.random.key(4), e, t)
     shared = {k: v.at[1, 1].set(steps[k][1, 1]) for k, v in others.items() if k != "obs"}

@@ -58,7 +58,9 @@ def fns(mode: str):
 @pytest.fixture(scope="module")
 def team():
     # Message mode does not change parameter shapes: one team serves every mode.
-    return jax.jit(WorldModel(model_cfg("seq"), SPEC).init_team)(jax.random.key(0))
+    # Run once: compiled without backend optimisation (8.8 s -> ~2 s on 2 cores).
+    return jax.jit(WorldModel(model_cfg("seq"), SPEC).init_team,
+                   compiler_options=FAST_COMPILE)(jax.random.key(0))
 
 
 @pytest.fixture(scope="module")
