@@ -16,9 +16,10 @@ install:
 train:
 	$(PY) -m seqwm_jax.train --task $(TASK) --preset $(PRESET) $(ARGS)
 
-# CPU-only and tiny: CI runs exactly this on 2 cores.
+# CPU-only and tiny: CI runs exactly this on 2 cores. The 12 slowest steps are listed at the end,
+# so every CI log shows where the suite's time went.
 test:
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadfile tests
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadfile --durations=12 tests
 
 bench:
 	$(PY) -m experiments.bench.envs
