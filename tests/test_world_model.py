@@ -58,7 +58,7 @@ def fns(mode: str):
 @pytest.fixture(scope="module")
 def team():
     # Message mode does not change parameter shapes: one team serves every mode.
-    # Run once: compiled without backend optimisation (8.8 s -> ~2 s on 2 cores).
+    # Run once: compiled without backend optimisation (1.6 s against 8.6 s on 2 cores).
     return jax.jit(WorldModel(model_cfg("seq"), SPEC).init_team,
                    compiler_options=FAST_COMPILE)(jax.random.key(0))
 
