@@ -17,8 +17,8 @@ from seqwm_jax.config import preset
 from seqwm_jax.logger import read_csv
 from seqwm_jax.train import PRETRAIN, SEED, Trainer, train
 
-# Both seeds are at 1.0 by 3,200 steps; at 2,400 seed 0 sat on the edge (0.25-0.62 success
-# under jax 0.10.1 and 0.10.2 numerics).
+# Both seeds are at 1.0 by 3,200 steps (with either planner size below); at 2,400 seed 0 sat
+# on the edge with the 64-sample planner (0.25-0.62 success under jax 0.10.1 and 0.10.2).
 TOTAL = 3_200
 
 
