@@ -2,7 +2,7 @@
 
 From three robots on, the smoke learner's Gate teams stall in front of the gate, and their
 critics' values stay below zero, as if the team had never been seen through
-(docs/RESULTS.md, twelfth and thirteenth sessions). Is that the whole failure? Here the
+(docs/results_log.md, twelfth and thirteenth sessions). Is that the whole failure? Here the
 seeding phase's first ``--scripted-fraction`` of the envs play
 :func:`experiments.scripted_gate.scripted` (the queue, which solves every Gate size), the
 others uniform random commands as usual, and training then goes on unchanged. If the teams
