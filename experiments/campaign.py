@@ -73,7 +73,8 @@ JOBS = {
     "gate5": Job("gate5", 1_000_000, num_seeds=1),
     # The comparison arm of the default n_step = 20: the one-step targets of sessions 1-5.
     "gate_n1": Job("gate", 1_000_000, options=("--update.n-step", "1")),
-    # PushBox's comparison arm: on the smoke preset n = 3 beat 20 (docs/results_log.md, 7th session).
+    # PushBox's comparison arm: on the smoke preset n = 3 beat 20 (docs/results_log.md,
+    # seventh session).
     "pushbox_n3": Job("pushbox", 3_000_000, options=("--update.n-step", "3")),
     # n = 20 with TD(0.8) targets: on the smoke preset as good as n = 3 on PushBox (tenth session).
     "pushbox_l08": Job("pushbox", 3_000_000, options=("--update.td-lambda", "0.8")),

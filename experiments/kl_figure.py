@@ -1,4 +1,5 @@
-"""The KL early stop's time saved and return lost, as in the paper's App. C.2 figure (right).
+"""The planner's time per step, as in the paper's App. C.2 figure: against the horizon H and
+the MPPI iterations K (left), and the KL early stop's time saved and return lost (right).
 
 Reads ``experiments.planner_sweep`` records (JSON) of trained teams and, for every KL
 threshold eta evaluated there, sets its time per control step and return against the same
@@ -11,9 +12,12 @@ team planning without the early stop:
 Prints one markdown table per record and draws one PNG: time per control step (left) and
 return (right), both relative to no early stop, against eta, one line per record, with the
 paper's BottleCap point (eta = 0.5: 57.3% of the time saved for 5.9% of the performance).
+With ``--bench``, an ``experiments.bench.planner`` record with a ``horizon_iterations``
+section (``--horizons 1 3 5 --iterations 2 4 6``) adds the left panel: one team's latency
+against H, one line per K.
 
     python -m experiments.kl_figure SWEEP.json [SWEEP.json ...] --out docs/figures/kl.png
-        [--labels LABEL ...]
+        [--labels LABEL ...] [--bench BENCH.json]
 """
 
 from __future__ import annotations
@@ -54,6 +58,14 @@ def early_stop_rows(record: dict) -> list[dict]:
     return sorted(rows, key=lambda r: r["eta"])
 
 
+def latency_by_iterations(bench: dict) -> dict[int, list[tuple[int, float]]]:
+    """A planner benchmark's ``horizon_iterations`` rows as {K: [(H, ms), ...] sorted by H}."""
+    lines: dict[int, list[tuple[int, float]]] = {}
+    for row in bench.get("horizon_iterations", []):
+        lines.setdefault(row["iterations"], []).append((row["horizon"], row["ms"]))
+    return {k: sorted(v) for k, v in sorted(lines.items())}
+
+
 def markdown(rows: list[dict]) -> str:
     """The rows as the table docs/PERFORMANCE.md quotes."""
     lines = ["| eta | iterations used | ms per control step | time saved | return | "
@@ -64,14 +76,27 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def figure(curves: dict[str, list[dict]], out: str) -> None:
-    """Time saved and return change against eta, one line per labelled record."""
+def figure(curves: dict[str, list[dict]], out: str, bench: dict | None = None) -> None:
+    """Time saved and return change against eta, one line per labelled record; with
+    ``bench``, a first panel of latency against H per K."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6))
+    panels = 3 if bench else 2
+    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.6))
+    left, right = axes[-2:]
+    if bench:
+        for k, points in latency_by_iterations(bench).items():
+            axes[0].plot(*zip(*points, strict=True), marker="o", label=f"K = {k}")
+        axes[0].set_xlabel("horizon H")
+        size = bench["horizon_iterations"][0]["size"]
+        axes[0].set_ylabel(f"ms per planning step, 1 team\n({size} sizes, {bench['device']})")
+        axes[0].xaxis.get_major_locator().set_params(integer=True)
+        axes[0].set_ylim(bottom=0)
+        axes[0].grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
     for label, rows in curves.items():
         etas = [r["eta"] for r in rows]
         left.plot(etas, [100 * r["time_saved"] for r in rows], marker="o", label=label)
@@ -86,7 +111,8 @@ def figure(curves: dict[str, list[dict]], out: str) -> None:
         ax.axhline(0.0, color="grey", lw=0.8)
         ax.grid(alpha=0.3)
     left.legend(fontsize=8)
-    fig.suptitle("KL early stop against planning without it (same team, same episodes)")
+    fig.suptitle(("Latency against H and K (left); " if bench else "")
+                 + "the KL early stop against planning without it (same team, same episodes)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     fig.savefig(out, dpi=100)
@@ -99,6 +125,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--labels", nargs="*", default=[],
                         help="one legend label per record (default: task, device, K)")
     parser.add_argument("--out", required=True, help="PNG path")
+    parser.add_argument("--bench", help="experiments.bench.planner JSON with a "
+                                        "horizon_iterations section: the left panel")
     args = parser.parse_args(argv)
     if args.labels and len(args.labels) != len(args.sweeps):
         raise ValueError(f"--labels: {len(args.labels)} labels for {len(args.sweeps)} sweeps")
@@ -113,7 +141,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                  f"{record['task']}, {record['device']}, {record['env_steps']} steps")
         print(f"{label} ({path}, {record['episodes']} episodes)\n\n{markdown(rows)}\n")
         curves[label] = rows
-    figure(curves, args.out)
+    bench = None
+    if args.bench:
+        with open(args.bench) as f:
+            bench = json.load(f)
+        if not latency_by_iterations(bench):
+            raise ValueError(f"--bench {args.bench}: no horizon_iterations rows")
+    figure(curves, args.out, bench)
 
 
 if __name__ == "__main__":

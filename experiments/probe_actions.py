@@ -1,8 +1,9 @@
 """What a trained Gate team's models predict for a move it does not make, against the env.
 
-A stuck Gate team (docs/results_log.md, fourth session) ends with one robot in line with the opening and
-a free path, and stays there. Is the move through the gate one its models score badly (the
-reward model or critic is wrong there), or one they score well that the planner never finds?
+A stuck Gate team (docs/results_log.md, fourth session) ends with one robot in line with the
+opening and a free path, and stays there. Is the move through the gate one its models score
+badly (the reward model or critic is wrong there), or one they score well that the planner
+never finds?
 This script answers it for one evaluation episode of a trained team:
 
 1. it replays the episode (``Trainer._evaluate``'s key layout: episode ``E`` of ``--seed S``

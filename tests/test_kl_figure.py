@@ -38,12 +38,28 @@ def test_each_threshold_is_set_against_its_own_reference():
     assert "| 2 | 1.50 | 5.00 | +50.0% | 95.0 | -5.0% | 1.00 |" in kl_figure.markdown(rows)
 
 
+BENCH = {"device": "cpu", "horizon_iterations": [
+    {"size": "smoke", "horizon": h, "iterations": k, "ms": float(h * k)}
+    for h in (3, 1) for k in (4, 2)]}
+
+
+def test_bench_rows_become_one_latency_line_per_iteration_count():
+    assert kl_figure.latency_by_iterations(BENCH) == {2: [(1, 2.0), (3, 6.0)],
+                                                      4: [(1, 4.0), (3, 12.0)]}
+
+
 def test_cli_draws_the_figure_and_rejects_bad_input(tmp_path, capsys):
     path = tmp_path / "sweep.json"
     path.write_text(json.dumps(RECORD))
     out = tmp_path / "kl.png"
     kl_figure.main([str(path), "--out", str(out)])
     assert out.stat().st_size > 0
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps(BENCH))
+    kl_figure.main([str(path), "--out", str(out), "--bench", str(bench)])
+    bench.write_text(json.dumps({"device": "cpu", "latency": []}))
+    with pytest.raises(ValueError, match="no horizon_iterations rows"):
+        kl_figure.main([str(path), "--out", str(out), "--bench", str(bench)])
     assert "gate, cpu, 36000 steps" in capsys.readouterr().out
     with pytest.raises(ValueError, match="--labels"):
         kl_figure.main([str(path), "--labels", "a", "b", "--out", str(out)])

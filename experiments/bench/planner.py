@@ -1,4 +1,5 @@
-"""Planner benchmark (SPEC §5): latency, batched throughput, latency vs agents, KL early stop.
+"""Planner benchmark (SPEC §5): latency, batched throughput, latency vs agents, KL early stop,
+and latency vs horizon and iterations.
 
 Times the jitted :func:`seqwm_jax.plan` (medians of repeated calls after warm-up, each call
 waited on with ``block_until_ready``; the planner state is fed back so warm starts and caches
@@ -13,6 +14,8 @@ per team-step implied by the network sizes.
         --profile $OUT/ptrace --dump-hlo          # + each traced row's optimised HLO
     python -m experiments.bench.planner --sizes paper --teams 128 --skip agents kl \
         --models input_pad_multiple=1 '' layer_norm=two_pass   # WorldModelConfig A/B
+    python -m experiments.bench.planner --sizes paper --skip latency throughput agents kl \
+        --horizons 1 3 5 --iterations 2 4 6     # the paper's App. C.2 figure, left panel
 
 FLOPs count matrix products only (2 per multiply-add), for two Q heads:
 ``dense`` applies every network to the full input ``[z, a, e]`` of every sample (Eq. 6 as
@@ -235,7 +238,8 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
         **profile,
         "size": size, "n": n, "teams": teams, "mode": pcfg.mode, "model": variant_label(model),
         "pad": wm.cfg.input_pad_multiple, "layer_norm": wm.cfg.layer_norm,
-        "kl_threshold": pcfg.kl_threshold, "ms": ms, "first_call_s": compile_s,
+        "kl_threshold": pcfg.kl_threshold, "horizon": pcfg.horizon,
+        "iterations": pcfg.iterations, "ms": ms, "first_call_s": compile_s,
         "mean_iterations": mean_iters, "team_steps_per_s": steps_per_s,
         "flops_dense_per_team_step": flops["dense"],
         "flops_executed_per_team_step": flops["executed"],
@@ -275,6 +279,12 @@ def main() -> None:
     parser.add_argument("--kl", type=str, nargs="+",
                         default=["none", "0", "0.1", "0.5", "1", "2", "5"],
                         help="KL thresholds eta ('none' disables)")
+    parser.add_argument("--horizons", type=int, nargs="*", default=[],
+                        help="with --iterations: one team's latency at each planning horizon "
+                             "H and iteration count K (the paper's App. C.2, left); off when "
+                             "empty")
+    parser.add_argument("--iterations", type=int, nargs="*", default=[],
+                        help="MPPI iteration counts K for --horizons")
     parser.add_argument("--obs-size", type=int, default=32)
     parser.add_argument("--action-size", type=int, default=3)
     parser.add_argument("--train", action="store_true", help="plan with train=True")
@@ -322,9 +332,9 @@ def main() -> None:
         record["matmul_tflops_fp32"] = matmul_tflops(1024 if on_cpu else 8192)
         print(f"matmul fp32 (default precision): {record['matmul_tflops_fp32']:.3g} TFLOP/s")
         write()
-    cols = ["size", "n", "teams", "mode", "kl_threshold", "precision", "model", "ms",
-            "mean_iterations", "team_steps_per_s", "tflops_dense", "tflops_executed",
-            "first_call_s"]
+    cols = ["size", "n", "teams", "mode", "horizon", "iterations", "kl_threshold",
+            "precision", "model", "ms", "mean_iterations", "team_steps_per_s", "tflops_dense",
+            "tflops_executed", "first_call_s"]
     variants = [(p, m) for p in args.precisions for m in args.models]
     first = args.models[0]
     plans = {
@@ -334,6 +344,8 @@ def main() -> None:
                    for m in ("blocking_free", "sequential") for n in args.agents],
         "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)}, "default",
                 first) for k in args.kl],
+        "horizon_iterations": [(big, 2, 0, {"horizon": h, "iterations": k}, "default", first)
+                               for h in args.horizons for k in args.iterations],
     }
     if len(args.precisions) > 1:
         record["action_agreement"] = action_agreement(
@@ -345,7 +357,7 @@ def main() -> None:
         print("actions vs the first --models variant:", record["model_agreement"], flush=True)
         write()
     for name, runs in plans.items():
-        if name in args.skip:
+        if name in args.skip or not runs:
             continue
         print(f"\n== {name}", flush=True)
         rows = record[name] = []
