@@ -85,7 +85,7 @@ def figure(curves: dict[str, list[dict]], out: str, bench: dict | None = None) -
     import matplotlib.pyplot as plt
 
     panels = 3 if bench else 2
-    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.6))
+    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 4.2))
     left, right = axes[-2:]
     if bench:
         for k, points in latency_by_iterations(bench).items():
@@ -103,19 +103,19 @@ def figure(curves: dict[str, list[dict]], out: str, bench: dict | None = None) -
         right.plot(etas, [100 * r["return_change"] for r in rows], marker="o", label=label)
     left.plot([PAPER_ETA], [100 * PAPER_TIME_SAVED], "k*", ms=10, label="paper, BottleCap")
     right.plot([PAPER_ETA], [-100 * PAPER_RETURN_LOST], "k*", ms=10, label="paper, BottleCap")
-    for ax, ylabel in ((left, "time per control step saved (%)"),
+    for ax, ylabel in ((left, "time saved per control step (%)"),
                        (right, "return change (%)")):
         ax.set_xscale("symlog", linthresh=0.1)  # eta = 0 (stop on no change) stays on it
         ax.set_xlabel("KL threshold η")
         ax.set_ylabel(ylabel)
         ax.axhline(0.0, color="grey", lw=0.8)
         ax.grid(alpha=0.3)
-    left.legend(fontsize=8)
+    left.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.3))
     fig.suptitle(("Latency against H and K (left); " if bench else "")
                  + "the KL early stop against planning without it (same team, same episodes)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    fig.savefig(out, dpi=100)
+    fig.savefig(out, dpi=100, bbox_inches="tight")  # the legend sits below the axes
     plt.close(fig)
 
 
