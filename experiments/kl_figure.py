@@ -48,7 +48,7 @@ def early_stop_rows(record: dict) -> list[dict]:
     pairs += [(r, ref) for r in kl if r.get("kl_threshold") is not None and ref]
     variants = {r["variant"]: r for r in record.get("variants", [])}
     for text, row in variants.items():
-        if "kl_threshold" in row and _base_variant(text) in variants:
+        if row.get("kl_threshold") is not None and _base_variant(text) in variants:
             pairs.append((row, variants[_base_variant(text)]))
     rows = [{"eta": float(r["kl_threshold"]), "iterations": r["iterations_per_agent_step"],
              "ms": r["ms_per_control_step"], "return": r["return"], "success": r["success"],

@@ -19,6 +19,9 @@ RECORD = {
     "variants": [_row(20.0, -50.0, 6.0, variant="iterations=6"),
                  _row(4.0, -60.0, 1.0, variant="iterations=6,kl_threshold=20",
                       iterations=6, kl_threshold=20.0),
+                 # a variant that names no threshold is a reference, not a row
+                 _row(9.0, 1.0, 6.0, variant="iterations=6,kl_threshold=none",
+                      iterations=6, kl_threshold=None),
                  # no reference without the stop: left out, not compared with another one
                  _row(1.0, 0.0, 1.0, variant="num_samples=64,kl_threshold=5",
                       num_samples=64, kl_threshold=5.0)],
