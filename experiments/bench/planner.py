@@ -23,7 +23,8 @@ written); ``executed`` is what the planner runs after folding the sample-indepen
 (the message, and ``z_0`` at ``h = 0``) into first-layer biases. Parameters are random (reward
 and critic heads perturbed away from their zero init), so iterations under a KL threshold show
 the mechanism and its cost, not a trained model's convergence; the return lost to early
-stopping (the paper's App. C.2 figure) needs a trained agent and is not measured here.
+stopping (the paper's App. C.2 figure) needs a trained agent and is not measured here
+(``experiments.planner_sweep`` measures it; ``experiments.kl_figure`` draws both).
 The JSON is rewritten after every row, so a run cut short keeps what it measured.
 """
 
