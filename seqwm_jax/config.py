@@ -117,6 +117,14 @@ class WorldModelConfig:
     (docs/PERFORMANCE.md), at the price of three matmuls per first layer; not yet timed.
     Planning, TD targets and messages keep the concatenated layers (``WorldModel.inference``)."""
 
+    stack_planner_networks: bool = False
+    """In the planner, networks that read the same input run as one stacked network: the
+    dynamics with the reward heads, and the two drawn critic heads (``networks.stacked_hidden``:
+    the first layers as one matmul against their kernels side by side, every further hidden
+    layer as one batched matmul, each LayerNorm + Mish once for all). The same function and
+    parameters; per MPPI step on a GPU about 4 fewer kernels of the ~55 one agent's iteration
+    launches (predicted, not yet timed: docs/PERFORMANCE.md). Training is unchanged."""
+
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
                   "num_reward_heads", "input_pad_multiple")

@@ -112,6 +112,11 @@ def dense(features: int, kernel_init: Callable, pad_rows: int, x: Inputs) -> jax
     return nn.Dense(features, kernel_init=init)(x)
 
 
+def activate(x: jax.Array, activation: str, simnorm_dim: int = 8) -> jax.Array:
+    """A hidden layer's activation: 'mish', or 'simnorm' over groups of ``simnorm_dim``."""
+    return simnorm(x, simnorm_dim) if activation == "simnorm" else jax.nn.mish(x)
+
+
 class NormedLinear(nn.Module):
     """Dense -> optional dropout -> LayerNorm -> activation ('mish' or 'simnorm').
     ``pad_rows``: trailing input features that are zero padding (:func:`zero_padded_init`);
@@ -129,10 +134,7 @@ class NormedLinear(nn.Module):
         x = dense(self.features, nn.initializers.lecun_normal(), self.pad_rows, x)
         if self.dropout > 0.0:
             x = nn.Dropout(self.dropout, deterministic=not train)(x)
-        x = layer_norm(self.norm)(x)
-        if self.activation == "simnorm":
-            return simnorm(x, self.simnorm_dim)
-        return jax.nn.mish(x)
+        return activate(layer_norm(self.norm)(x), self.activation, self.simnorm_dim)
 
 
 class MLP(nn.Module):
@@ -204,3 +206,62 @@ def concat(*xs: jax.Array) -> jax.Array:
     """Concatenates features, broadcasting leading batch dims (e.g. a shared message)."""
     batch = jnp.broadcast_shapes(*(x.shape[:-1] for x in xs))
     return jnp.concatenate([jnp.broadcast_to(x, (*batch, x.shape[-1])) for x in xs], axis=-1)
+
+
+# ------------------------------------------------------------ stacked networks (inference)
+# Networks that read the same input through hidden layers of the same widths (an agent's
+# dynamics and reward heads, the critic's heads) can run as one: the first layer as one matmul
+# against their kernels side by side, every further hidden layer as one batched matmul, each
+# LayerNorm + Mish once over all of them. Only their output layers differ. The planner's
+# per-sample steps launch fewer GPU kernels so (WorldModelConfig.stack_planner_networks).
+
+
+def members(tree: dict) -> dict:
+    """An MLP's (or Ensemble's) param tree with a leading member axis: an Ensemble's
+    ``(num, ...)`` leaves as they are, a single MLP's with an axis of 1."""
+    if "VmapMLP_0" in tree:
+        return tree["VmapMLP_0"]
+    return jax.tree.map(lambda x: x[None], tree)
+
+
+def hidden_names(tree: dict) -> list[str]:
+    """The names of an MLP tree's ``NormedLinear`` layers in order (for a network with a
+    plain ``Dense`` output, its hidden layers)."""
+    names = [k for k in tree if k.startswith("NormedLinear_")]
+    return sorted(names, key=lambda k: int(k.rsplit("_", 1)[1]))
+
+
+def side_by_side(kernel: jax.Array) -> jax.Array:
+    """Members' first kernels ``(M, in, w)`` as one ``(in, M·w)`` matmul operand."""
+    m, d_in, w = kernel.shape
+    return jnp.moveaxis(kernel, 0, 1).reshape(d_in, m * w)
+
+
+def stacked_hidden(layers: Sequence[dict], first_kernel: jax.Array, first_bias: jax.Array,
+                   x: jax.Array, norm: str) -> jax.Array:
+    """The hidden layers of M networks that read the same ``x (..., in)``: ``-> (M, ..., w)``.
+
+    ``layers``: each hidden ``NormedLinear``'s params stacked on (M, ...), in order (the
+    first's ``Dense_0`` is ignored, and so is its dropout: inference); ``first_kernel (in, M·w)``
+    (:func:`side_by_side`) and ``first_bias (M, w)`` replace it, so a caller may fold shared
+    inputs into the bias. The same function as each network's own hidden layers."""
+    m, w = first_bias.shape
+    h = (x @ first_kernel).reshape(*x.shape[:-1], m, w) + first_bias
+    h = jnp.moveaxis(h, -2, 0)
+
+    def normalise(params, h):
+        return activate(layer_norm(norm).apply({"params": params}, h), "mish")
+
+    h = jax.vmap(normalise)(layers[0]["LayerNorm_0"], h)
+    layer = NormedLinear(w, norm=norm)
+    for params in layers[1:]:
+        h = jax.vmap(lambda params, h: layer.apply({"params": params}, h))(params, h)
+    return h
+
+
+def member_dense(dense_params: dict, h: jax.Array) -> jax.Array:
+    """Each member's own output ``Dense`` (kernel ``(M, w, out)``, bias ``(M, out)``) on its
+    hidden features ``h (M, ..., w)``: ``-> (M, ..., out)``."""
+    kernel, bias = dense_params["kernel"], dense_params["bias"]
+    out = jnp.einsum("m...w,mwo->m...o", h, kernel)
+    return out + bias.reshape(bias.shape[0], *(1,) * (h.ndim - 2), bias.shape[-1])

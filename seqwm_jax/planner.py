@@ -45,7 +45,8 @@ from flax import struct
 from seqwm_jax import math as sm
 from seqwm_jax.config import PlannerConfig
 from seqwm_jax.message import Message, as_input
-from seqwm_jax.networks import concat, padding, zero_pad
+from seqwm_jax.networks import (NormedLinear, concat, hidden_names, member_dense, members,
+                                pad_features, padding, side_by_side, stacked_hidden, zero_pad)
 from seqwm_jax.world_model import WorldModel
 
 Params = Any
@@ -245,6 +246,30 @@ def _replace_first_dense(tree: Params, path: tuple[str, ...], kernel: jax.Array,
     return {**tree, path[0]: _replace_first_dense(tree[path[0]], path[1:], kernel, bias)}
 
 
+class _FoldedLayer(NamedTuple):
+    """A network's first layer ``[z, a, e] W + b`` with the sample-independent inputs folded
+    into its bias; leaves keep an ensemble's leading head axis (the ``...``)."""
+
+    path: tuple[str, ...]  # of its Dense in the param tree (:func:`_first_dense`)
+    bias: jax.Array        # (H+1, ..., w): e_h W_e + b
+    bias0: jax.Array       # (..., w): at h = 0, plus z_0 W_z
+    rows_za: jax.Array     # (..., za_pad, w): the rows a sample's [z, a] meets
+    rows_a: jax.Array      # (..., a_pad, w): the rows a sample's a meets at h = 0
+
+
+def _fold_first_layer(tree: Params, e: jax.Array, z0: jax.Array, d_z: int, a_dim: int,
+                      multiple: int) -> _FoldedLayer:
+    """Folds ``e (H+1, msg)`` and ``z0 (d_z,)`` into the first layer of a dynamics, reward or
+    critic tree (rows ``[z | a | e]``); the per-sample rows are zero-padded as the networks
+    pad their inputs (``input_pad_multiple``)."""
+    path, d = _first_dense(tree)
+    kernel, za = d["kernel"], d_z + a_dim
+    bias = jnp.einsum("hm,...mo->h...o", e, kernel[..., za: za + e.shape[-1], :]) + d["bias"]
+    bias0 = bias[0] + jnp.einsum("d,...do->...o", z0, kernel[..., :d_z, :])
+    return _FoldedLayer(path, bias, bias0, _kernel_rows(kernel, 0, za, multiple),
+                        _kernel_rows(kernel, d_z, za, multiple))
+
+
 def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
                   key: jax.Array, pessimism: float = 0.0) -> _AgentModel:
     """WorldModel with the sample-independent inputs folded into first-layer biases.
@@ -253,44 +278,23 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     ``[z, a] W_za + (e W_e + b)``: ``e_h W_e`` is computed once per horizon step instead of
     once per sample and iteration (the message is ``n (d_z + A + 1)`` wide, the largest part of
     the input). At ``h = 0`` ``z_0`` is shared too and folds likewise. Exactly the same
-    function as :func:`_generic_model`, up to float rounding (tested). The per-sample kernels
-    are zero-padded as the networks pad their inputs (``input_pad_multiple``).
+    function as :func:`_generic_model`, up to float rounding (tested). With
+    ``WorldModelConfig.stack_planner_networks`` the dynamics and reward heads run as one
+    stacked network, and so do the two critic heads (:func:`_stacked_steps`).
     """
     wm = wm.inference  # planning needs no input gradients: concatenated first layers
     d_z, a_dim, m = wm.cfg.latent_dim, wm.spec.action_size, wm.cfg.input_pad_multiple
-    za, msg = d_z + a_dim, e.shape[-1]
     z0 = wm.encode(p, obs)
+    dyn = _fold_first_layer(p["dynamics"], e, z0, d_z, a_dim, m)
+    rew = _fold_first_layer(p["reward"], e, z0, d_z, a_dim, m)
+    if wm.cfg.stack_planner_networks:
+        ctx, first_step, step = _stacked_steps(wm, p, dyn, rew, pessimism)
+    else:
+        ctx, first_step, step = _separate_steps(wm, p, dyn, rew, pessimism)
 
-    def split(name):
-        path, d = _first_dense(p[name])
-        return path, d["kernel"], d["bias"]
-
-    # dynamics / reward: rows [z | a | e]; ctx holds e_h W_e + b for h = 0..H.
-    dyn_path, dyn_k, dyn_b = split("dynamics")
-    act_path, act_k, act_b = split("actor")
-    ctx = {
-        "dynamics": e @ dyn_k[za: za + msg] + dyn_b,   # (H+1, mlp)
-        "actor": e @ act_k[d_z: d_z + msg] + act_b,    # (H+1, mlp)
-    }
-
-    def dyn_params(bias, kernel):
-        return {**p, "dynamics": _replace_first_dense(p["dynamics"], dyn_path, kernel, bias)}
-
-    reward_at, first_reward = _folded_reward(wm, p, z0, e, ctx, pessimism)
-    dyn_za, dyn_a = _kernel_rows(dyn_k, 0, za, m), _kernel_rows(dyn_k, d_z, za, m)
-
-    def step(c, z, a):
-        pd = dyn_params(c["dynamics"], dyn_za)
-        return wm.next(pd, z, a, _EMPTY), reward_at(c, z, a)
-
-    # h = 0: z_0 is the same for every sample, so only a (N, A) meets a per-sample matmul.
-    dyn_b0 = ctx["dynamics"][0] + z0 @ dyn_k[:d_z]
-
-    def first_step(a):
-        pd = dyn_params(dyn_b0, dyn_a)
-        return wm.next(pd, _EMPTY, a, _EMPTY), first_reward(a)
-
-    act_z = _kernel_rows(act_k, 0, d_z, m)
+    act_path, act = _first_dense(p["actor"])
+    ctx["actor"] = e @ act["kernel"][d_z: d_z + e.shape[-1]] + act["bias"]  # (H+1, mlp)
+    act_z = _kernel_rows(act["kernel"], 0, d_z, m)
 
     def pi(c, z, k):
         pa = {**p, "actor": _replace_first_dense(p["actor"], act_path, act_z, c["actor"])}
@@ -300,38 +304,85 @@ def _folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     # Terminal Q: two random heads (fixed for this agent and step), and only those two run.
     heads = sm.two_distinct_heads(key, wm.cfg.num_q)
     critic = jax.tree.map(lambda x: x[heads], p["critic"])
-    crit_path, crit = _first_dense(critic)
-    crit_k = crit["kernel"]                                         # (2, in, mlp)
-    crit_b = jnp.einsum("m,qmo->qo", e[-1], crit_k[:, za: za + msg]) + crit["bias"]
-    critic = _replace_first_dense(critic, crit_path, _kernel_rows(crit_k, 0, za, m), crit_b)
-    two_heads = wm._critic_pair  # noqa: SLF001 - the critic's Ensemble with 2 members
+    crit = _fold_first_layer(critic, e[-1:], z0, d_z, a_dim, m)
+    if wm.cfg.stack_planner_networks:
+        q_logits = _stacked_critic(wm, critic, crit)
+    else:
+        critic = _replace_first_dense(critic, crit.path, crit.rows_za, crit.bias[0])
+        two_heads = wm._critic_pair  # noqa: SLF001 - the critic's Ensemble with 2 members
 
-    def q(z, a):
-        return wm.to_scalar(two_heads.apply({"params": critic}, concat(z, a)))
+        def q_logits(z, a):
+            return two_heads.apply({"params": critic}, concat(z, a))
 
-    return _AgentModel(z0, ctx, first_step, step, pi, q)
+    return _AgentModel(z0, ctx, first_step, step, pi,
+                       lambda z, a: wm.to_scalar(q_logits(z, a)))
 
 
-def _folded_reward(wm: WorldModel, p: Params, z0: jax.Array, e: jax.Array, ctx: dict,
-                   pessimism: float) -> tuple[Any, Any]:
-    """The folded model's reward at step h, ``(ctx_h, z, a) -> (N,)``, and at h = 0,
-    ``a -> (N,)`` (``WorldModel.score_reward_heads``); adds its folded biases to ``ctx``.
-    Every reward head folds as the dynamics do: a single head's first kernel is (in, mlp),
-    an ensemble's (heads, in, mlp), hence the ellipses."""
-    d_z, a_dim, m = wm.cfg.latent_dim, wm.spec.action_size, wm.cfg.input_pad_multiple
-    za, msg = d_z + a_dim, e.shape[-1]
-    path, d = _first_dense(p["reward"])
-    kernel = d["kernel"]
-    ctx["reward"] = jnp.einsum("hm,...mo->h...o", e, kernel[..., za: za + msg, :]) + d["bias"]
-    bias0 = ctx["reward"][0] + jnp.einsum("d,...do->...o", z0, kernel[..., :d_z, :])
+def _separate_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLayer,
+                    pessimism: float) -> tuple[dict, Any, Any]:
+    """``(ctx, first_step, step)`` through the dynamics and reward networks one by one
+    (``WorldModel.next`` and ``WorldModel.reward_heads`` with the folded first layers)."""
 
-    def read(bias, rows, z, a):
-        pr = {**p, "reward": _replace_first_dense(p["reward"], path, rows, bias)}
-        return wm.score_reward_heads(wm.reward_heads(pr, z, a, _EMPTY), pessimism)
+    def with_first(name, folded, rows, bias):
+        return {**p, name: _replace_first_dense(p[name], folded.path, rows, bias)}
 
-    rows_za, rows_a = _kernel_rows(kernel, 0, za, m), _kernel_rows(kernel, d_z, za, m)
-    return (lambda c, z, a: read(c["reward"], rows_za, z, a),
-            lambda a: read(bias0, rows_a, _EMPTY, a))
+    def run(rows, b_dyn, b_rew, z, a):
+        z_next = wm.next(with_first("dynamics", dyn, rows[0], b_dyn), z, a, _EMPTY)
+        heads = wm.reward_heads(with_first("reward", rew, rows[1], b_rew), z, a, _EMPTY)
+        return z_next, wm.score_reward_heads(heads, pessimism)
+
+    za, a_only = (dyn.rows_za, rew.rows_za), (dyn.rows_a, rew.rows_a)
+    return ({"dynamics": dyn.bias, "reward": rew.bias},
+            lambda a: run(a_only, dyn.bias0, rew.bias0, _EMPTY, a),
+            lambda c, z, a: run(za, c["dynamics"], c["reward"], z, a))
+
+
+def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLayer,
+                   pessimism: float) -> tuple[dict, Any, Any]:
+    """``(ctx, first_step, step)`` with the dynamics and the reward heads as one stacked
+    network of ``1 + num_reward_heads`` members (``networks.stacked_hidden``): one matmul per
+    hidden layer for all of them. The same function as :func:`_separate_steps`; the stacked
+    first kernels and biases are built once per agent and control step, outside the loops."""
+    one_head = wm.cfg.num_reward_heads == 1
+    multiple, norm = wm.cfg.input_pad_multiple, wm.cfg.layer_norm
+
+    def stack(d, r, axis):  # the dynamics' leaf and the reward heads' on a member axis
+        r = jnp.expand_dims(r, axis) if one_head else r
+        return jnp.concatenate([jnp.expand_dims(d, axis), r], axis=axis)
+
+    dyn_tree, rew_tree = members(p["dynamics"]), members(p["reward"])
+    names = hidden_names(rew_tree)
+    layers = [jax.tree.map(lambda d, r: jnp.concatenate([d, r]), dyn_tree[n], rew_tree[n])
+              for n in names]
+    out = NormedLinear(wm.cfg.latent_dim, "simnorm", simnorm_dim=wm.cfg.simnorm_dim, norm=norm)
+    out_params = p["dynamics"][f"NormedLinear_{len(names)}"]
+    kernel_za = side_by_side(stack(dyn.rows_za, rew.rows_za, 0))
+    kernel_a = side_by_side(stack(dyn.rows_a, rew.rows_a, 0))
+
+    def run(kernel, bias, x):
+        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm)
+        z_next = out.apply({"params": out_params}, h[0])
+        heads = member_dense(rew_tree["Dense_0"], h[1:])          # (R, N, bins)
+        return z_next, wm.score_reward_heads(heads, pessimism)
+
+    return ({"stacked": stack(dyn.bias, rew.bias, 1)},            # (H+1, M, w)
+            lambda a: run(kernel_a, stack(dyn.bias0, rew.bias0, 0), a),
+            lambda c, z, a: run(kernel_za, c["stacked"], concat(z, a)))
+
+
+def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
+    """The two drawn critic heads as one stacked network: ``(z, a) -> logits (2, N, bins)``,
+    the same function as their Ensemble with the folded first layer."""
+    tree = members(critic)
+    layers = [tree[n] for n in hidden_names(tree)]
+    kernel, multiple = side_by_side(crit.rows_za), wm.cfg.input_pad_multiple
+
+    def q_logits(z, a):
+        x = pad_features(concat(z, a), multiple)
+        h = stacked_hidden(layers, kernel, crit.bias[0], x, wm.cfg.layer_norm)
+        return member_dense(tree["Dense_0"], h)
+
+    return q_logits
 
 
 def _agent_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,
