@@ -45,8 +45,18 @@ from flax import struct
 from seqwm_jax import math as sm
 from seqwm_jax.config import PlannerConfig
 from seqwm_jax.message import Message, as_input
-from seqwm_jax.networks import (NormedLinear, concat, hidden_names, member_dense, members,
-                                pad_features, padding, side_by_side, stacked_hidden, zero_pad)
+from seqwm_jax.networks import (
+    NormedLinear,
+    concat,
+    hidden_names,
+    member_dense,
+    members,
+    pad_features,
+    padding,
+    side_by_side,
+    stacked_hidden,
+    zero_pad,
+)
 from seqwm_jax.world_model import WorldModel
 
 Params = Any
