@@ -305,13 +305,8 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
     the paper's single reward head, with a pessimistic ensemble of heads, with unpadded
     network inputs (the others are padded, the default), with split first layers and with
     the stacked planner networks (one head, and the pessimistic ensemble)."""
-    from seqwm_jax.planner import (
-        _actor_rollouts,
-        _broadcast,
-        _folded_model,
-        _generic_model,
-        _sequence_values,
-    )
+    from seqwm_jax.folding import folded_model, generic_model
+    from seqwm_jax.planner import _actor_rollouts, _broadcast, _sequence_values
 
     d_m = wm.msg_size
     p = jax.tree.map(lambda x: x[1], make_team(wm))
@@ -323,7 +318,7 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
     @jax.jit
     def run(p, obs, e, acts):
         out = []
-        for make in (_folded_model, _generic_model):
+        for make in (folded_model, generic_model):
             m = make(wm, p, obs, e, k, pessimism)
             out.append((_sequence_values(m, acts, 0.9, k), _actor_rollouts(m, 4, H, k),
                         _broadcast(m, acts[0], k)))
@@ -334,7 +329,7 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
     for f, s in zip(jax.tree.leaves(fast), jax.tree.leaves(slow), strict=True):
         np.testing.assert_allclose(f, s, atol=1e-4, rtol=1e-4)
     if pessimism:  # and the penalty is there: the pessimistic values lie below the mixture's
-        plain = jax.jit(lambda p: _sequence_values(_generic_model(wm, p, obs, e, k), acts,
+        plain = jax.jit(lambda p: _sequence_values(generic_model(wm, p, obs, e, k), acts,
                                                    0.9, k))(p)
         assert float(jnp.min(plain - fast[0])) > 1e-3
 
