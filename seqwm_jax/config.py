@@ -122,8 +122,11 @@ class WorldModelConfig:
     dynamics with the reward heads, and the two drawn critic heads (``networks.stacked_hidden``:
     the first layers as one matmul against their kernels side by side, every further hidden
     layer as one batched matmul, each LayerNorm + Mish once for all). The same function and
-    parameters; per MPPI step on a GPU about 4 fewer kernels of the ~55 one agent's iteration
-    launches (predicted, not yet timed: docs/PERFORMANCE.md). Training is unchanged."""
+    parameters. For one unbatched team, whose step is launch-bound: about 4 fewer GPU kernels
+    per MPPI horizon step (predicted, not yet timed: docs/PERFORMANCE.md). Under ``vmap`` over
+    teams (training's collection, evaluation) the member axis of the batched matmuls meets
+    the team axis, and XLA moves the activations between them: on the CPU a 128-team step
+    copies ~3x the bytes and runs ~34% slower. Training's update is unchanged."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
