@@ -47,8 +47,9 @@ class AgentModel(NamedTuple):
     first_step: a (N, A) -> (ẑ_1 (N, d_z), r̂_0 (N,)) from z0 at h = 0.
     step:       (ctx_h, z (N, d_z), a (N, A)) -> (ẑ' (N, d_z), r̂ (N,)).
     pi:         (ctx_h, z (N, d_z), key) -> (sampled action (N, A), mean action (N, A)).
-    q:          (z (N, d_z), a (N, A)) -> Q̂ (N,) at h = H, the average of two random heads
-                chosen once per agent and control step.
+    q:          (z (N, d_z), a (N, A)) -> Q̂ (2, N) at h = H from two random critic heads,
+                chosen once per agent and control step (the planner's
+                ``optimistic_value`` combines them).
     """
 
     z0: jax.Array
@@ -184,7 +185,7 @@ def folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
             return two_heads.apply({"params": critic}, concat(z, a))
 
     return AgentModel(z0, ctx, first_step, step, pi,
-                       lambda z, a: wm.to_scalar(q_logits(z, a)))
+                      lambda z, a: wm.to_scalar(q_logits(z, a)))
 
 
 def _separate_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLayer,
