@@ -126,7 +126,8 @@ class WorldModelConfig:
     per MPPI horizon step (predicted, not yet timed: docs/PERFORMANCE.md). Under ``vmap`` over
     teams (training's collection, evaluation) the member axis of the batched matmuls meets
     the team axis, and XLA moves the activations between them: on the CPU a 128-team step
-    moves ~4x the bytes in copies and runs ~34% slower. Training's update is unchanged."""
+    moves ~4x the bytes in copies (``experiments.bench.planner --dump-hlo`` records them
+    per row). Training's update is unchanged."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",

@@ -3,7 +3,14 @@
 import jax
 import jax.numpy as jnp
 
-from experiments.bench.hlo import census, instruction_scopes, kernel_kind, loop_census, matmul_flops
+from experiments.bench.hlo import (
+    census,
+    instruction_scopes,
+    kernel_kind,
+    loop_census,
+    matmul_flops,
+    relayouts,
+)
 
 
 def test_counts_loop_trips_and_the_costliest_branch_only():
@@ -132,3 +139,39 @@ def test_unnamed_instructions_take_their_computations_scope_only_where_it_is_cle
     assert scopes["copy.1"] == "looped"   # its computation is all "looped"
     assert scopes["copy.2"] == "other"    # a mixed computation gives no scope
     assert scopes["c"] == "looped" and scopes["d"] == "outside"
+
+
+# A loop of 4 trips that transposes a 128-element array, then copies two more outside it.
+_RELAYOUT_LOOP = """\
+%body (t: (s32[], f32[8,16])) -> (s32[], f32[8,16]) {
+  %t = (s32[], f32[8,16]{1,0}) parameter(0)
+  %i = s32[] get-tuple-element(%t), index=0
+  %y = f32[8,16]{1,0} get-tuple-element(%t), index=1
+  %tr = f32[8,16]{0,1} transpose(%y), dimensions={0,1}
+  %small = f32[2]{0} copy(%i)
+  ROOT %out = (s32[], f32[8,16]{1,0}) tuple(%i, %tr)
+}
+
+%cond (u: (s32[], f32[8,16])) -> pred[] {
+  %u = (s32[], f32[8,16]{1,0}) parameter(0)
+  ROOT %p = pred[] constant(true)
+}
+
+ENTRY %main (x: f32[8,16]) -> bf16[64] {
+  %x = f32[8,16]{1,0} parameter(0)
+  %z = s32[] constant(0)
+  %init = (s32[], f32[8,16]{1,0}) tuple(%z, %x)
+  %w = (s32[], f32[8,16]{1,0}) while(%init), condition=%cond, body=%body, \
+backend_config={"known_trip_count":{"n":"4"}}
+  %c = f32[8,16]{0,1} copy(%x)
+  ROOT %transpose_fusion.2 = bf16[64]{0} fusion(%c), kind=kLoop, calls=%body
+}
+"""
+
+
+def test_relayouts_count_loop_trips_and_the_bytes_moved():
+    # 4 transposes of 128 f32 in the loop, one copy of 128 f32 and one fusion of 64 bf16
+    # after it, each read and written; the 2-element copies only without a floor.
+    assert relayouts(_RELAYOUT_LOOP, min_elements=64) == {
+        "count": 6, "bytes": 2 * (4 * 128 * 4 + 128 * 4 + 64 * 2)}
+    assert relayouts(_RELAYOUT_LOOP)["count"] == 10

@@ -15,6 +15,8 @@ around it; fusions are entered, and of a ``conditional`` only the costliest bran
   instruction comes from (its ``op_name`` metadata), and how many instructions each scope
   executes per call, a compile-time proxy of its kernels (``experiments.bench.attribute``
   counts the real ones in a GPU trace).
+- :func:`relayouts`: the copies and transposes one call runs and the bytes they move, where
+  the layouts ops want disagree (e.g. a ``vmap``'s batch axis against a batched matmul's).
 - :func:`loop_census` and :func:`kernel_kind`: per ``while`` loop of a GPU program, its trip
   count and what one trip launches (GEMMs, Triton fusions, reductions,
   elementwise fusions, copies), the anatomy of an MPPI iteration in docs/PERFORMANCE.md.
@@ -188,6 +190,35 @@ def census(hlo_text: str, scopes: Sequence[str]) -> dict[str, int]:
     counts: collections.Counter = collections.Counter()
     _walk(comps, entry, 1, visit, counts, enter_fusions=False)
     return dict(counts)
+
+
+_RELAYOUT = re.compile(r" (copy|transpose)\(")
+_OUTPUT = re.compile(r" = (\w+)\[([\d,]*)\]")
+_ELEMENT_BYTES = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "f16": 2,
+                  "bf16": 2, "s16": 2, "u16": 2, "s8": 1, "u8": 1, "pred": 1}
+
+
+def relayouts(hlo_text: str, min_elements: int = 1) -> dict[str, int]:
+    """The top-level copies and transposes one call executes (and fusions named for one),
+    every loop trip counted, of outputs with at least ``min_elements`` elements: ``{"count",
+    "bytes"}``, the bytes read plus written. Pure data movement: where it grows between two
+    variants of one function, the ops around it want layouts that disagree."""
+    comps, entry = _computations(hlo_text)
+
+    def visit(line: str, shapes: dict, trips: int, total: collections.Counter) -> None:
+        name = _name(line)
+        named = " fusion(" in line and ("transpose" in name or "copy" in name)
+        out = _OUTPUT.search(line)
+        if out is None or not (_RELAYOUT.search(line) or named):
+            return
+        elements = math.prod(_dims(out.group(2)))
+        if elements >= min_elements:
+            total["count"] += trips
+            total["bytes"] += trips * 2 * elements * _ELEMENT_BYTES.get(out.group(1), 4)
+
+    counts: collections.Counter = collections.Counter()
+    _walk(comps, entry, 1, visit, counts, enter_fusions=False)
+    return {"count": counts["count"], "bytes": counts["bytes"]}
 
 
 def kernel_kind(line: str) -> str:

@@ -14,6 +14,8 @@ per team-step implied by the network sizes.
         --profile $OUT/ptrace --dump-hlo          # + each traced row's optimised HLO
     python -m experiments.bench.planner --sizes paper --teams 128 --skip agents kl \
         --models input_pad_multiple=1 '' layer_norm=two_pass   # WorldModelConfig A/B
+    python -m experiments.bench.planner --sizes paper --teams 1 128 1024 --skip agents kl \
+        --models '' stack_planner_networks=True --dump-hlo  # + each row's relayouts
     python -m experiments.bench.planner --sizes paper --skip latency throughput agents kl \
         --horizons 1 3 5 --iterations 2 4 6     # the paper's App. C.2 figure, left panel
 
@@ -42,6 +44,7 @@ import jax.numpy as jnp
 
 from experiments.bench import ModelVariant, median_ms, model_variant, provenance, variant_label
 from experiments.bench.attribute import attribute_dir
+from experiments.bench.hlo import relayouts
 from experiments.bench.trace import describe, trace_calls
 from seqwm_jax.config import PlannerConfig, WorldModelConfig
 from seqwm_jax.planner import init_planner_state, plan
@@ -200,6 +203,23 @@ def model_agreement(size: str, teams: int, models: list[ModelVariant], args) -> 
                                          for label, a in acts.items()}}
 
 
+RELAYOUT_FLOOR = 65_536
+"""``relayouts`` counts copies of at least this many elements (128 samples' 512 features):
+the activations' relayouts, not the small per-step bookkeeping."""
+
+
+def _optimised_hlo(step, teams: int, wm: WorldModel, pcfg: PlannerConfig, params, state,
+                   obs, args) -> str:
+    """The optimised HLO text of a row's jitted call (``plan`` itself for one unbatched team,
+    else the ``vmap`` over teams)."""
+    key = jax.random.key(0)
+    if teams == 0:
+        lowered = plan.lower(wm, pcfg, params, state, obs, key, 0.99, train=args.train)
+    else:
+        lowered = step.lower(params, state, obs, jax.random.split(key, teams))
+    return lowered.compile().as_text()
+
+
 def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
                model: ModelVariant) -> dict:
     _, pcfg = SIZES[size]
@@ -222,16 +242,17 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
     flops = team_step_flops(wm.cfg, wm.spec, pcfg, mean_iters)
     steps_per_s = b / (ms * 1e-3)
     profile = {}
+    # The optimised HLO (the timed calls compiled it, so this is a cache hit): its data
+    # movement per call, and beside a trace the names its kernels are attributed by.
+    hlo = _optimised_hlo(step, teams, wm, pcfg, params, carry[0], obs, args) \
+        if args.dump_hlo else None
+    if hlo is not None:
+        profile["relayouts"] = relayouts(hlo, RELAYOUT_FLOOR)
     if args.profile is not None and teams == 0:  # single-team rows: where launches dominate
         directory = os.path.join(args.profile,
                                  f"{size}_n{n}_{pcfg.mode}_{time.time_ns()}")
-        profile = {"profile": trace_calls(call, carry, PROFILED_CALLS, directory, top=40)[1]}
-        if args.dump_hlo:
-            # The optimised HLO beside the trace: its kernels are named after HLO
-            # instructions, whose metadata names the source function each comes from (the
-            # timed calls compiled it, so this is a cache hit).
-            hlo = plan.lower(wm, pcfg, params, carry[0], obs, jax.random.key(0), 0.99,
-                             train=args.train).compile().as_text()
+        profile["profile"] = trace_calls(call, carry, PROFILED_CALLS, directory, top=40)[1]
+        if hlo is not None:
             with open(os.path.join(directory, "plan.hlo.txt"), "w") as f:
                 f.write(hlo)
             profile["profile"]["phases"] = attribute_dir(directory, PROFILED_CALLS)["kernels"]
@@ -303,8 +324,9 @@ def main() -> None:
                              "sections use the first")
     parser.add_argument("--out", default="experiments/results/bench_planner.json")
     parser.add_argument("--dump-hlo", action="store_true",
-                        help="with --profile: also write each traced row's optimised HLO "
-                             "(plan.hlo.txt) beside its trace")
+                        help="every row records its copies and transposes (relayouts, from "
+                             "its optimised HLO); with --profile each traced row's HLO "
+                             "(plan.hlo.txt) is also written beside its trace")
     parser.add_argument("--profile", metavar="DIR",
                         help="also trace each single-team row's planner calls into DIR and add "
                              "their kernel statistics (experiments.bench.trace) to the row")
