@@ -222,12 +222,19 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
 
     dyn_tree, rew_tree = members(p["dynamics"]), members(p["reward"])
     names = hidden_names(rew_tree)
-    layers = [jax.tree.map(lambda d, r: jnp.concatenate([d, r]), dyn_tree[n], rew_tree[n])
-              for n in names]
+    def members_of(name, part=None):  # one layer (or its part) of every member, stacked
+        d, r = dyn_tree[name], rew_tree[name]
+        d, r = (d, r) if part is None else (d[part], r[part])
+        return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), d, r)
+
+    # The first layer's Dense is the side-by-side kernels below: only its LayerNorm stacks.
+    layers = [{"LayerNorm_0": members_of(names[0], "LayerNorm_0")},
+              *(members_of(n) for n in names[1:])]
     out = NormedLinear(wm.cfg.latent_dim, "simnorm", simnorm_dim=wm.cfg.simnorm_dim, norm=norm)
     out_params = p["dynamics"][f"NormedLinear_{len(names)}"]
     kernel_za = side_by_side(stack(dyn.rows_za, rew.rows_za, 0))
     kernel_a = side_by_side(stack(dyn.rows_a, rew.rows_a, 0))
+    bias0 = stack(dyn.bias0, rew.bias0, 0)                        # (M, w), outside the loops
 
     def run(kernel, bias, x):
         h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm)
@@ -236,7 +243,7 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
         return z_next, wm.score_reward_heads(heads, pessimism)
 
     return ({"stacked": stack(dyn.bias, rew.bias, 1)},            # (H+1, M, w)
-            lambda a: run(kernel_a, stack(dyn.bias0, rew.bias0, 0), a),
+            lambda a: run(kernel_a, bias0, a),
             lambda c, z, a: run(kernel_za, c["stacked"], concat(z, a)))
 
 
