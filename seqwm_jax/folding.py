@@ -8,7 +8,7 @@ for every sample, so its contribution to each network's first layer is computed 
 control step and folded into that layer's bias ("shared-input folding"); the per-sample
 matmuls then see only ``(z, a)`` (``a`` alone at ``h = 0``), only the two sampled Q heads run,
 and with ``WorldModelConfig.stack_planner_networks`` networks that read the same input run as
-one stacked network. Any other object with WorldModel's public methods is planned with
+one stacked network. Any other object with WorldModel's public methods is planned
 through those methods (:func:`generic_model`, also the reference the fast path is tested
 against).
 """
@@ -222,6 +222,7 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
 
     dyn_tree, rew_tree = members(p["dynamics"]), members(p["reward"])
     names = hidden_names(rew_tree)
+
     def members_of(name, part=None):  # one layer (or its part) of every member, stacked
         d, r = dyn_tree[name], rew_tree[name]
         d, r = (d, r) if part is None else (d[part], r[part])

@@ -30,7 +30,7 @@ that layer's bias ("shared-input folding", :mod:`seqwm_jax.folding`); the per-sa
 then only see ``(z, a)`` (``a`` alone at ``h = 0``) and only the two sampled Q heads are
 evaluated. Any other object with WorldModel's public methods (``encode``, ``next``,
 ``reward``, ``to_scalar``, ``pi``, ``q_value``, and ``cfg.latent_dim`` / ``spec``) is planned
-with through those methods directly.
+through those methods directly.
 """
 
 from __future__ import annotations
