@@ -1,7 +1,9 @@
 """Files a training run's logs as a setting of ``experiments/results`` (docs/RESULTS.md).
 
 A setting is ``<results>/<setting>/`` with the run's ``config.json`` (and any other JSON
-record beside it, e.g. ``scripted_seeding.json``) and, per seed,
+record beside it, e.g. ``scripted_seeding.json``, except a measurement of an earlier
+checkpoint than the logs end at: a resumed run keeps its 36k ``value_error_seed0.json`` beside
+108k logs) and, per seed,
 ``seed<k>/eval.csv`` and the training log gzipped as ``seed<k>/metrics.csv.gz``. Every cell
 is rewritten by :func:`seqwm_jax.logger.format_cell` (integers exactly, other numbers to 7
 significant digits, about what their float32 holds), and the gzip carries no time stamp, so
@@ -20,6 +22,7 @@ import csv
 import glob
 import gzip
 import io
+import json
 import os
 import shutil
 from collections.abc import Sequence
@@ -62,17 +65,49 @@ def write_csv(text: str, path: str) -> None:
         f.write(csv_bytes(text, path))
 
 
+def last_env_steps(eval_csv: str) -> int:
+    """The env steps of ``eval_csv``'s last row: where the run's logs (and, as training
+    ends on an evaluation and a checkpoint, its last checkpoint) stand."""
+    rows = list(csv.DictReader(io.StringIO(read_text(eval_csv))))
+    return int(float(rows[-1]["env_steps"])) if rows else 0
+
+
+def measured_steps(record_path: str) -> int | None:
+    """The env steps of the checkpoint a JSON record measured (``env_steps``, one number or
+    one per seed: the fewest), or None for a record of no checkpoint (``config.json``, a
+    random team's ``-1``)."""
+    with open(record_path) as f:
+        record = json.load(f)
+    steps = record.get("env_steps") if isinstance(record, dict) else None
+    steps = min(steps) if isinstance(steps, list) and steps else steps
+    return steps if isinstance(steps, int) and steps >= 0 else None
+
+
+def copy_records(run_dir: str, setting_dir: str, final_steps: int) -> list[str]:
+    """Copies ``run_dir``'s JSON records into ``setting_dir``, except those that measured a
+    checkpoint before ``final_steps``; returns the paths left out."""
+    stale = []
+    for record in sorted(glob.glob(os.path.join(run_dir, "*.json"))):
+        steps = measured_steps(record)
+        if steps is not None and steps < final_steps:
+            stale.append(record)
+        else:
+            shutil.copyfile(record, os.path.join(setting_dir, os.path.basename(record)))
+    return stale
+
+
 def collect(run_dir: str, setting_dir: str) -> list[str]:
-    """Files ``run_dir``'s JSON records (its config) and every seed's logs under
-    ``setting_dir``; returns the seed directories written."""
+    """Files ``run_dir``'s JSON records (its config; :func:`copy_records`) and every seed's
+    logs under ``setting_dir``; returns the seed directories written."""
     # A one-seed run logs into the run dir itself (seqwm_jax.train.seed_dirs): its seed0.
     seeds = sorted(glob.glob(os.path.join(run_dir, "seed*", "eval.csv"))) or sorted(
         glob.glob(os.path.join(run_dir, "eval.csv")))
     if not seeds:
         raise FileNotFoundError(f"no eval.csv nor seed*/eval.csv under {run_dir}")
     os.makedirs(setting_dir, exist_ok=True)
-    for meta in glob.glob(os.path.join(run_dir, "*.json")):  # config.json and the like
-        shutil.copyfile(meta, os.path.join(setting_dir, os.path.basename(meta)))
+    final_steps = max(last_env_steps(eval_csv) for eval_csv in seeds)
+    for record in copy_records(run_dir, setting_dir, final_steps):
+        print(f"left out {record}: it measured a checkpoint before {final_steps} env steps")
     written = []
     for eval_csv in seeds:
         src = os.path.dirname(eval_csv)

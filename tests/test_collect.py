@@ -1,5 +1,6 @@
 """experiments/collect.py and the logger's output: what a committed setting holds."""
 
+import json
 import math
 import os
 
@@ -65,6 +66,23 @@ def test_collect_is_byte_stable_and_reformat_leaves_collected_files_alone(run, t
     with open(gz, "rb") as f:
         assert f.read() == first  # no time stamp in the gzip
     assert collect.reformat(results) == 0
+
+
+def test_collect_leaves_out_records_of_an_earlier_checkpoint(run, tmp_path, capsys):
+    # A run resumed from 50 to 100 env steps keeps the records measured at its 50-step end.
+    records = {"value_error_seed0.json": {"env_steps": 50, "success": 0.9},
+               "value_error_seed1.json": {"env_steps": 100, "success": 0.8},
+               "reward_model.json": {"env_steps": [100, 50]},  # one per seed: the fewest
+               "planner_sweep.json": {"env_steps": -1}}  # a random team: no checkpoint
+    for name, record in records.items():
+        (tmp_path / "run" / name).write_text(json.dumps(record))
+    setting = str(tmp_path / "results" / "gate_test")
+    collect.collect(run, setting)
+    assert sorted(f for f in os.listdir(setting) if f.endswith(".json")) == [
+        "config.json", "planner_sweep.json", "scripted_seeding.json", "value_error_seed1.json"]
+    out = capsys.readouterr().out
+    assert "reward_model.json" in out and "value_error_seed0.json" in out
+    assert "before 100 env steps" in out
 
 
 def test_logger_rows_need_no_reformatting(tmp_path):
