@@ -117,17 +117,17 @@ class WorldModelConfig:
     (docs/PERFORMANCE.md), at the price of three matmuls per first layer; not yet timed.
     Planning, TD targets and messages keep the concatenated layers (``WorldModel.inference``)."""
 
-    stack_planner_networks: bool = False
+    stack_planner_networks: bool = True
     """In the planner, networks that read the same input run as one stacked network: the
     dynamics with the reward heads, and the two drawn critic heads (``networks.stacked_hidden``:
     the first layers as one matmul against their kernels side by side, every further hidden
     layer as one batched matmul, each LayerNorm + Mish once for all). The same function and
-    parameters. For one unbatched team, whose step is launch-bound: about 4 fewer GPU kernels
-    per MPPI horizon step (predicted, not yet timed: docs/PERFORMANCE.md). Under ``vmap`` over
-    teams (training's collection, evaluation) the member axis of the batched matmuls meets
-    the team axis, and XLA moves the activations between them: on the CPU a 128-team step
-    moves ~4x the bytes in copies (``experiments.bench.planner --dump-hlo`` records them
-    per row). Training's update is unchanged."""
+    parameters. One unbatched team's step is launch-bound, and this is about 4 fewer GPU
+    kernels per MPPI horizon step: 6.48 -> 5.56 ms per planning step at paper sizes (H100).
+    Under ``vmap`` over 128 teams (training's collection) it times the same (102.4 ms):
+    XLA:GPU's layouts absorb the copies between the team and member axes that XLA:CPU
+    inserts (docs/PERFORMANCE.md). Training's update is unchanged. A saved config.json
+    from before this field existed loads as False."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",

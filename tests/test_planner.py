@@ -289,22 +289,24 @@ ENSEMBLE_WM = WorldModel(dataclasses.replace(WM.cfg, num_reward_heads=3), WM.spe
 UNPADDED_WM = WorldModel(dataclasses.replace(WM.cfg, input_pad_multiple=1), WM.spec)
 # First layers as one matmul per input (networks.SplitDense), the fold's kernels sliced alike.
 SPLIT_WM = WorldModel(dataclasses.replace(WM.cfg, split_first_layer=True), WM.spec)
-# The dynamics with the reward heads, and the two critic heads, as stacked networks.
-STACKED_WM = WorldModel(dataclasses.replace(WM.cfg, stack_planner_networks=True), WM.spec)
-STACKED_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
-                                                     stack_planner_networks=True), WM.spec)
+# WM and ENSEMBLE_WM run the dynamics with the reward heads, and the two critic heads, as
+# stacked networks (the default); these run every network on its own.
+UNSTACKED_WM = WorldModel(dataclasses.replace(WM.cfg, stack_planner_networks=False), WM.spec)
+UNSTACKED_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
+                                                       stack_planner_networks=False), WM.spec)
 
 
 @pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5), (UNPADDED_WM, 0.0),
-                                          (SPLIT_WM, 0.0), (STACKED_WM, 0.0),
-                                          (STACKED_ENSEMBLE_WM, 1.5)],
+                                          (SPLIT_WM, 0.0), (UNSTACKED_WM, 0.0),
+                                          (UNSTACKED_ENSEMBLE_WM, 1.5)],
                          ids=["one_reward_head", "pessimistic_reward_heads", "unpadded_inputs",
-                              "split_first_layer", "stacked", "stacked_reward_heads"])
+                              "split_first_layer", "unstacked", "unstacked_reward_heads"])
 def test_folded_fast_path_equals_public_methods(wm, pessimism):
     """The shared-input folding computes the same functions as WorldModel's methods, with
     the paper's single reward head, with a pessimistic ensemble of heads, with unpadded
     network inputs (the others are padded, the default), with split first layers and with
-    the stacked planner networks (one head, and the pessimistic ensemble)."""
+    every planner network on its own (one head, and the pessimistic ensemble; the others
+    stack them, the default)."""
     from seqwm_jax.folding import folded_model, generic_model
     from seqwm_jax.planner import _actor_rollouts, _broadcast, _sequence_values
 

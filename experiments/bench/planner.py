@@ -15,7 +15,7 @@ per team-step implied by the network sizes.
     python -m experiments.bench.planner --sizes paper --teams 128 --skip agents kl \
         --models input_pad_multiple=1 '' layer_norm=two_pass   # WorldModelConfig A/B
     python -m experiments.bench.planner --sizes paper --teams 1 128 1024 --skip agents kl \
-        --models '' stack_planner_networks=True --dump-hlo  # + each row's relayouts
+        --models stack_planner_networks=False '' --dump-hlo  # + each row's relayouts
     python -m experiments.bench.planner --sizes paper --skip latency throughput agents kl \
         --horizons 1 3 5 --iterations 2 4 6     # the paper's App. C.2 figure, left panel
 
