@@ -197,7 +197,8 @@ def figures(groups: dict[str, Runs], out: str) -> None:
             mean, ci = mean_ci(values)
             for ax, x, xlabel in ((axes[row, 0], steps, "env steps (per seed)"),
                                   (axes[row, 1], times, "wall-clock (s)")):
-                ax.plot(x, mean, marker="o", label=f"mean of {len(runs)} seeds")
+                ax.plot(x, mean, marker="o",
+                        label=f"mean of {len(runs)} seeds" if len(runs) > 1 else "1 seed")
                 if len(runs) > 1:
                     low, high = mean - ci, mean + ci
                     if key == "eval/success":  # a rate's normal interval can leave [0, 1]
