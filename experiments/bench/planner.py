@@ -313,7 +313,10 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--skip", nargs="*", default=[],
-                        choices=["latency", "throughput", "agents", "kl", "matmul"])
+                        choices=["latency", "throughput", "agents", "kl", "matmul", "agreement"],
+                        help="sections to leave out; 'agreement': the 64-team action checks "
+                             "between --precisions and between --models (two more compiles "
+                             "each, ~40 s on a GPU at paper sizes)")
     parser.add_argument("--precisions", nargs="+", default=["default"],
                         choices=["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"],
                         help="matmul algorithms to time (latency, throughput) and compare")
@@ -370,12 +373,13 @@ def main() -> None:
         "horizon_iterations": [(big, 2, 0, {"horizon": h, "iterations": k}, "default", first)
                                for h in args.horizons for k in args.iterations],
     }
-    if len(args.precisions) > 1:
+    check = "agreement" not in args.skip
+    if check and len(args.precisions) > 1:
         record["action_agreement"] = action_agreement(
             big, 64, ["default", *[p for p in args.precisions if p != "default"]], args)
         print("actions vs default precision:", record["action_agreement"], flush=True)
         write()
-    if len(args.models) > 1:
+    if check and len(args.models) > 1:
         record["model_agreement"] = model_agreement(big, 64, args.models, args)
         print("actions vs the first --models variant:", record["model_agreement"], flush=True)
         write()
