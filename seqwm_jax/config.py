@@ -126,7 +126,8 @@ class WorldModelConfig:
     kernels per MPPI horizon step: 6.48 -> 5.56 ms per planning step at paper sizes (H100).
     Under ``vmap`` over 128 teams (training's collection) it times the same (102.4 ms):
     XLA:GPU's layouts absorb the copies between the team and member axes that XLA:CPU
-    inserts (docs/PERFORMANCE.md). Training's update is unchanged. A saved config.json
+    inserts (on the CPU, at smoke sizes, its timings are mixed; docs/PERFORMANCE.md).
+    Training's update is unchanged. A saved config.json
     from before this field existed loads as False."""
 
     def __post_init__(self) -> None:

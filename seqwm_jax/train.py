@@ -367,8 +367,8 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 
 
 # Model fields whose default changed after runs were saved without them: such a run was
-# trained with the value given here (its checkpoint's shapes, its LayerNorm's rounding), not
-# today's default.
+# trained with the value given here (its checkpoint's shapes, its LayerNorm's and planner's
+# rounding), not today's default.
 _SAVED_BEFORE = {"model": {"input_pad_multiple": 1, "layer_norm": "fast",
                            "stack_planner_networks": False}}
 
