@@ -27,7 +27,7 @@ import os
 import shutil
 from collections.abc import Sequence
 
-from seqwm_jax.logger import format_cell
+from seqwm_jax.logger import format_cell, read_csv
 
 
 def reformatted(text: str) -> str:
@@ -68,8 +68,8 @@ def write_csv(text: str, path: str) -> None:
 def last_env_steps(eval_csv: str) -> int:
     """The env steps of ``eval_csv``'s last row: where the run's logs (and, as training
     ends on an evaluation and a checkpoint, its last checkpoint) stand."""
-    rows = list(csv.DictReader(io.StringIO(read_text(eval_csv))))
-    return int(float(rows[-1]["env_steps"])) if rows else 0
+    rows = read_csv(eval_csv)
+    return int(rows[-1]["env_steps"]) if rows else 0
 
 
 def measured_steps(record_path: str) -> int | None:
