@@ -78,6 +78,9 @@ JOBS = {
     "pushbox_n3": Job("pushbox", 3_000_000, options=("--update.n-step", "3")),
     # n = 20 with TD(0.8) targets: on the smoke preset as good as n = 3 on PushBox (tenth session).
     "pushbox_l08": Job("pushbox", 3_000_000, options=("--update.td-lambda", "0.8")),
+    # Its DecWM arm (issue #6's PushBox ablation, with the targets the SeqWM arm learned with).
+    "pushbox_dec_l08": Job("pushbox", 3_000_000, message_mode="dec",
+                           options=("--update.td-lambda", "0.8")),
     # Unpadded network inputs (every run before the twenty-third session was; the default pads
     # them to multiples of 8: the same function, faster GPU matmuls, docs/PERFORMANCE.md).
     # The padding arm against "gate"; both use today's default LayerNorm.
