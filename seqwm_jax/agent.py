@@ -209,6 +209,11 @@ def init_agent_state(wm: WorldModel, ucfg: UpdateConfig, key: jax.Array) -> Agen
     )
 
 
+UNOPTIMISED_COMPILE = {"xla_backend_optimization_level": 0}
+"""``jax.jit`` compiler options that skip XLA's backend (LLVM) optimisation: for programs run
+once (:func:`jit_once`) or a few times (the CPU tests' MJX steps)."""
+
+
 def jit_once(fn: Callable, **jit_kwargs: Any) -> Callable:
     """``jax.jit(fn, **jit_kwargs)`` for a program that runs once, such as an initialiser.
 
@@ -218,7 +223,7 @@ def jit_once(fn: Callable, **jit_kwargs: Any) -> Callable:
     Compiler options belong to top-level programs only, so inside another trace (``jit``,
     ``eval_shape``) the call is an ordinary nested ``jit``.
     """
-    once = jax.jit(fn, compiler_options={"xla_backend_optimization_level": 0}, **jit_kwargs)
+    once = jax.jit(fn, compiler_options=UNOPTIMISED_COMPILE, **jit_kwargs)
     nested = jax.jit(fn, **jit_kwargs)
 
     def call(*args: Any) -> Any:

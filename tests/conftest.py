@@ -15,7 +15,7 @@ os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_TEST_FLAGS}".
 
 # XLA:CPU backend optimisation off: MJX steps compile ~2x faster (14 s -> 7 s on 2 cores) and
 # run ~3x slower, the right trade for tests that run a few hundred steps.
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
+from seqwm_jax.agent import UNOPTIMISED_COMPILE as FAST_COMPILE  # noqa: E402  (after XLA_FLAGS)
 
 
 @pytest.fixture(scope="session")
