@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import hashlib
 import os
 import statistics
 import subprocess
@@ -27,15 +28,38 @@ def commit(paths: tuple[str, ...] = CODE_PATHS) -> str:
         return "unknown"
 
 
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def code_digest(paths: tuple[str, ...] = CODE_PATHS, root: str = REPO_ROOT) -> str:
+    """The first 12 hex digits of a SHA-256 over the ``*.py`` files under ``paths`` (each
+    file's path relative to ``root``, then its bytes, in sorted order).
+
+    It names the code itself, where :func:`commit` names what git says: a warm device
+    machine kept the ``.git`` of its first call, so a later call's record read that older
+    commit (thirty-fourth session). ``git checkout C && python -c 'from experiments.bench
+    import code_digest; print(code_digest())'`` gives a commit's digest to match."""
+    digest = hashlib.sha256()
+    files = sorted(os.path.relpath(os.path.join(d, f), root)
+                   for p in paths for d, _, names in os.walk(os.path.join(root, p))
+                   for f in names if f.endswith(".py"))
+    for rel in files:
+        with open(os.path.join(root, rel), "rb") as fh:
+            digest.update(rel.replace(os.sep, "/").encode() + b"\0" + fh.read() + b"\0")
+    return digest.hexdigest()[:12]
+
+
 def provenance() -> dict:
-    """Where and with what a record was measured: the device, backend, jax, UTC date, commit
-    and ``XLA_FLAGS`` (variants such as command buffers differ only there)."""
+    """Where and with what a record was measured: the device, backend, jax, UTC date, commit,
+    the code's digest (:func:`code_digest`) and ``XLA_FLAGS`` (variants such as command
+    buffers differ only there)."""
     import jax
 
     return {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
             "jax": jax.__version__,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "commit": commit(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+            "commit": commit(), "code_digest": code_digest(),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 ModelVariant = tuple[tuple[str, Any], ...]
