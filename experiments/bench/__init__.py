@@ -35,10 +35,11 @@ def code_digest(paths: tuple[str, ...] = CODE_PATHS, root: str = REPO_ROOT) -> s
     """The first 12 hex digits of a SHA-256 over the ``*.py`` files under ``paths`` (each
     file's path relative to ``root``, then its bytes, in sorted order).
 
-    It names the code itself, where :func:`commit` names what git says: a warm device
-    machine kept the ``.git`` of its first call, so a later call's record read that older
-    commit (thirty-fourth session). ``git checkout C && python -c 'from experiments.bench
-    import code_digest; print(code_digest())'`` gives a commit's digest to match."""
+    It names the code itself, where :func:`commit` names what git says: on a warm device
+    machine a record once read an older commit than the tree it ran (thirty-fourth session;
+    most likely that machine's ``.git`` from its first call). ``git checkout C && python -c
+    'from experiments.bench import code_digest; print(code_digest())'`` gives a commit's
+    digest to match."""
     digest = hashlib.sha256()
     files = sorted(os.path.relpath(os.path.join(d, f), root)
                    for p in paths for d, _, names in os.walk(os.path.join(root, p))
