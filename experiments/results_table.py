@@ -13,10 +13,12 @@ counts the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` pr
 of one setting and per third of its run, the training episodes' reward terms and counters
 (``episode_terms/*``, logged since ``bacb026``): how each seed's return was made. ``--arms
 LABEL=SETTING[,SETTING...] ...`` prints arms of a comparison (seeds of several settings pooled)
-at equal env steps ``--at``: mean eval success and the seeds below 0.5.
+at equal env steps ``--at``: mean eval success and the seeds below 0.5; with ``--compare NAME``
+it also draws the arms' curves on one figure, ``FIGURES/NAME.png``.
 
     python -m experiments.results_table [--results experiments/results] [--figures docs/figures]
         [--train-steps 19200] [--terms SETTING] [--arms LABEL=SETTING,... ...] [--at STEP ...]
+        [--compare NAME]
 """
 
 from __future__ import annotations
@@ -181,42 +183,85 @@ def _thousands(value: float, _position: int) -> str:
     return f"{value / 1000:g}k"
 
 
-def figures(groups: dict[str, Runs], out: str) -> None:
+def _draw(axes, runs: Runs, key: str, label: str, band_label: str | None = None) -> None:
+    """``key``'s mean over the seeds of ``runs`` against env steps (``axes[0]``) and wall-clock
+    (``axes[1]``), with its 95% band (clipped to [0, 1] for success) where there are seeds."""
+    steps, times, values = _aligned(runs, key)
+    mean, ci = mean_ci(values)
+    for ax, x in zip(axes, (steps, times), strict=True):
+        (line,) = ax.plot(x, mean, marker="o", label=label)
+        if len(runs) > 1:
+            low, high = mean - ci, mean + ci
+            if key == "eval/success":  # a rate's normal interval can leave [0, 1]
+                low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
+            ax.fill_between(x, low, high, alpha=0.25, facecolor=line.get_color(),
+                            label=band_label)
+
+
+def _panels(title: str, draw) -> object:
+    """A 2×2 figure: eval success (top) and return (bottom) against env steps (left) and
+    wall-clock (right); ``draw(axes_row, key)`` puts the curves on one row."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib import ticker
 
-    os.makedirs(out, exist_ok=True)
-    for name, runs in groups.items():
-        fig, axes = plt.subplots(2, 2, figsize=(9, 6))
-        for row, (key, label) in enumerate((("eval/success", "eval success"),
-                                            ("eval/return", "eval return"))):
-            steps, times, values = _aligned(runs, key)
-            mean, ci = mean_ci(values)
-            for ax, x, xlabel in ((axes[row, 0], steps, "env steps (per seed)"),
-                                  (axes[row, 1], times, "wall-clock (s)")):
-                ax.plot(x, mean, marker="o",
-                        label=f"mean of {len(runs)} seeds" if len(runs) > 1 else "1 seed")
-                if len(runs) > 1:
-                    low, high = mean - ci, mean + ci
-                    if key == "eval/success":  # a rate's normal interval can leave [0, 1]
-                        low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
-                    ax.fill_between(x, low, high, alpha=0.25, label="95% interval")
-                ax.set_xlim(left=0)  # curves read from the start of training
-                ax.set_xlabel(xlabel)
-                ax.set_ylabel(label)
-                ax.grid(alpha=0.3)
-            axes[row, 0].xaxis.set_major_formatter(ticker.FuncFormatter(_thousands))
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6))
+    for row, (key, label) in enumerate((("eval/success", "eval success"),
+                                        ("eval/return", "eval return"))):
+        draw(axes[row], key)
+        for ax, xlabel in zip(axes[row], ("env steps (per seed)", "wall-clock (s)"), strict=True):
+            ax.set_xlim(left=0)  # curves read from the start of training
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
             if key == "eval/success":
-                for ax in axes[row]:
-                    ax.set_ylim(-0.05, 1.05)
-        axes[0, 0].legend()
-        fig.suptitle(name)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, f"{name}.png"), dpi=100)
-        plt.close(fig)
+                ax.set_ylim(-0.05, 1.05)
+        axes[row, 0].xaxis.set_major_formatter(ticker.FuncFormatter(_thousands))
+    axes[0, 0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def _save(fig, path: str) -> None:
+    import matplotlib.pyplot as plt
+
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def figures(groups: dict[str, Runs], out: str) -> None:
+    """One figure per setting, ``out/<setting>.png``: its seeds' mean and 95% band."""
+    for name, runs in groups.items():
+        label = f"mean of {len(runs)} seeds" if len(runs) > 1 else "1 seed"
+        fig = _panels(name, lambda axes, key, runs=runs, label=label:
+                      _draw(axes, runs, key, label, band_label="95% interval"))
+        _save(fig, os.path.join(out, f"{name}.png"))
+
+
+def compare_figure(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
+                   path: str) -> None:
+    """The arms of a comparison on one figure (``path``): per arm, its settings' seeds pooled,
+    the mean and 95% band. The pooled seeds must share their evaluation steps."""
+    for label, names in arms:
+        missing = [n for n in names if n not in groups]
+        if missing:
+            raise ValueError(f"--arms {label}: no results for {missing}")
+        runs = [r for n in names for r in groups[n]]
+        steps = {tuple(row["env_steps"] for row in r[:min(map(len, runs))]) for r in runs}
+        if len(steps) > 1:
+            raise ValueError(f"--arms {label}: its seeds evaluate at different steps {steps}")
+
+    def draw(axes, key):
+        for label, names in arms:
+            runs = [r for n in names for r in groups[n]]
+            _draw(axes, runs, key, f"{label} ({len(runs)} seeds)")
+
+    name = os.path.splitext(os.path.basename(path))[0]
+    _save(_panels(f"{name}: " + " against ".join(label for label, _ in arms), draw), path)
 
 
 def main() -> None:
@@ -228,6 +273,8 @@ def main() -> None:
     parser.add_argument("--terms", help="print this setting's reward-term table only")
     parser.add_argument("--arms", nargs="+", metavar="LABEL=SETTING[,SETTING...]",
                         help="print the comparison of these arms at --at env steps only")
+    parser.add_argument("--compare", metavar="NAME",
+                        help="with --arms: also draw the arms on one figure, FIGURES/NAME.png")
     parser.add_argument("--at", type=float, nargs="+",
                         default=[12_000, 18_000, 24_000, 30_000, 36_000])
     args = parser.parse_args()
@@ -235,7 +282,10 @@ def main() -> None:
         print(terms_table(load_groups(args.results, "metrics.csv")[args.terms]))
         return
     if args.arms:
-        print(arms_table(load_groups(args.results), [parse_arm(a) for a in args.arms], args.at))
+        groups, arms = load_groups(args.results), [parse_arm(a) for a in args.arms]
+        print(arms_table(groups, arms, args.at))
+        if args.compare:
+            compare_figure(groups, arms, os.path.join(args.figures, f"{args.compare}.png"))
         return
     groups = load_groups(args.results)
     print(table(groups))

@@ -114,3 +114,16 @@ def test_arms_table_pools_settings_and_counts_seeds_below_half(results, tmp_path
         rt.parse_arm("task_card")
     with pytest.raises(ValueError, match="no results for"):
         rt.arms_table(groups, [("x", ["missing"])], [100])
+
+
+def test_compare_figure_draws_the_arms_and_refuses_unaligned_seeds(results, tmp_path):
+    _write(tmp_path / "other" / "seed0" / "eval.csv", [
+        {"env_steps": 150, "time_s": 5, "eval/success": 0.0, "eval/return": 0.0}])
+    groups = rt.load_groups(results)
+    path = str(tmp_path / "figs" / "a_vs_b.png")
+    rt.compare_figure(groups, [("a", ["task_card"]), ("b", ["other"])], path)
+    assert os.path.getsize(path) > 0
+    with pytest.raises(ValueError, match="different steps"):  # 150 against 100: not poolable
+        rt.compare_figure(groups, [("a", ["task_card", "other"])], path)
+    with pytest.raises(ValueError, match="no results for"):
+        rt.compare_figure(groups, [("x", ["missing"])], path)
