@@ -158,6 +158,14 @@ def parse_arm(text: str) -> tuple[str, list[str]]:
     return label, settings.split(",")
 
 
+def arm_runs(groups: dict[str, Runs], label: str, names: list[str]) -> Runs:
+    """The seeds of one arm: those of its settings ``names``, pooled."""
+    missing = [n for n in names if n not in groups]
+    if missing:
+        raise ValueError(f"--arms {label}: no results for {missing}")
+    return [r for n in names for r in groups[n]]
+
+
 def arms_table(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
                steps: list[float], threshold: float = 0.5) -> str:
     """Arms of a comparison at equal env steps: per arm (its settings' seeds pooled) and step,
@@ -165,10 +173,7 @@ def arms_table(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
     lines = ["| arm | settings | seeds | " + " | ".join(f"{s:,.0f}" for s in steps) + " |",
              "| --- | --- | --- |" + " --- |" * len(steps)]
     for label, names in arms:
-        missing = [n for n in names if n not in groups]
-        if missing:
-            raise ValueError(f"--arms {label}: no results for {missing}")
-        runs = [r for n in names for r in groups[n]]
+        runs = arm_runs(groups, label, names)
         cells = []
         for step in steps:
             at = [row["eval/success"] for r in runs for row in r if row["env_steps"] == step]
@@ -246,18 +251,14 @@ def compare_figure(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
                    path: str) -> None:
     """The arms of a comparison on one figure (``path``): per arm, its settings' seeds pooled,
     the mean and 95% band. The pooled seeds must share their evaluation steps."""
-    for label, names in arms:
-        missing = [n for n in names if n not in groups]
-        if missing:
-            raise ValueError(f"--arms {label}: no results for {missing}")
-        runs = [r for n in names for r in groups[n]]
+    pooled = {label: arm_runs(groups, label, names) for label, names in arms}
+    for label, runs in pooled.items():
         steps = {tuple(row["env_steps"] for row in r[:min(map(len, runs))]) for r in runs}
         if len(steps) > 1:
             raise ValueError(f"--arms {label}: its seeds evaluate at different steps {steps}")
 
     def draw(axes, key):
-        for label, names in arms:
-            runs = [r for n in names for r in groups[n]]
+        for label, runs in pooled.items():
             _draw(axes, runs, key, f"{label} ({len(runs)} seeds)")
 
     name = os.path.splitext(os.path.basename(path))[0]
