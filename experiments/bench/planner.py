@@ -16,6 +16,8 @@ per team-step implied by the network sizes.
         --models input_pad_multiple=1 '' layer_norm=two_pass   # WorldModelConfig A/B
     python -m experiments.bench.planner --sizes paper --teams 1 128 1024 --skip agents kl \
         --models stack_planner_networks=False '' --dump-hlo  # + each row's relayouts
+    python -m experiments.bench.planner --sizes paper --teams 256 --skip latency agents kl \
+        --models '' stack_planner_networks=False --profile /tmp/ptrace --profile-batched
     python -m experiments.bench.planner --sizes paper --skip latency throughput agents kl \
         --horizons 1 3 5 --iterations 2 4 6     # the paper's App. C.2 figure, left panel
 
@@ -248,7 +250,8 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
         if args.dump_hlo else None
     if hlo is not None:
         profile["relayouts"] = relayouts(hlo, RELAYOUT_FLOOR)
-    if args.profile is not None and teams == 0:  # single-team rows: where launches dominate
+    # Single-team rows by default, where launches dominate; batched ones on request.
+    if args.profile is not None and (teams == 0 or args.profile_batched):
         directory = os.path.join(args.profile,
                                  f"{size}_n{n}_{pcfg.mode}_{time.time_ns()}")
         profile["profile"] = trace_calls(call, carry, PROFILED_CALLS, directory, top=40)[1]
@@ -333,6 +336,9 @@ def main() -> None:
     parser.add_argument("--profile", metavar="DIR",
                         help="also trace each single-team row's planner calls into DIR and add "
                              "their kernel statistics (experiments.bench.trace) to the row")
+    parser.add_argument("--profile-batched", action="store_true",
+                        help="with --profile, trace the batched (--teams) rows too: where a "
+                             "variant's kernel time, not its launches, decides")
     args = parser.parse_args()
     if args.smoke:
         args.sizes, args.teams, args.agents = ["smoke"], [1, 16], [2, 5]
