@@ -11,7 +11,11 @@ planning team ``loops`` was measured slower (6.7-8.3 ms against 6.1, H100, 2026-
 update has not been measured with it. ``autotune0`` skips XLA's GEMM/fusion autotuning: the
 first training iteration of the default preset compiles for ~111 s on an H200, an eighth of
 Gate's 15-minute target, and the question is how much of that autotuning is and what it
-costs at run time (each row gives both: the timed figure and the first call).
+costs at run time (each row gives both: the timed figure and the first call); it was 13 s of
+the 73 and cost 4-7x at run time (H200, 2026-12-20). ``parallel_compile`` asks the other way
+round: XLA compiles a GPU program's LLVM module on one thread unless told otherwise, and the
+lent host has 16 cores, so whether splitting it shortens the first call without changing
+the program (the run-time figures and losses should match ``default``'s).
 
     python -m experiments.bench.xla_flags --out $OUT/xla_flags \\
         --planner "--sizes paper --teams 1 128 --skip agents kl matmul" \\
@@ -38,6 +42,8 @@ VARIANTS = {
     "loops": f"--xla_gpu_enable_command_buffer={_GRAPHED},WHILE,CONDITIONAL",
     "none": "--xla_gpu_enable_command_buffer=",
     "autotune0": "--xla_gpu_autotune_level=0",
+    "parallel_compile": "--xla_gpu_enable_llvm_module_compilation_parallelism=true "
+                        "--xla_gpu_force_compilation_parallelism=16",
 }
 """Variant name -> flags appended to ``XLA_FLAGS`` (``default``: XLA's own)."""
 
