@@ -12,6 +12,8 @@ agent order, once per variant of the planner config:
   one step) and without it (an empty slot); ``--drop 1`` without the cache plans with no
   messages at all (DecWM's input at test time, with the SeqWM-trained models);
 * ``order``: the fixed agent order against the reversed one (who gives way to whom);
+* ``idle``: agent ``j``'s executed actions replaced by zeros (its robot stands still; it
+  still plans and broadcasts): can the others do the task without it?
 * ``variants``: any PlannerConfig fields, e.g. ``--variants num_samples=512,iterations=6``
   (more search than the team was trained with: does a better plan exist in its own model?),
   timed like the thresholds (``iterations=6,kl_threshold=2``: the early stop at the paper's
@@ -21,7 +23,7 @@ Every variant uses the same episodes (same reset and planner keys). Writes a JSO
 prints markdown tables.
 
     python -m experiments.planner_sweep RUN_DIR [--seed-index K] [--episodes 32]
-        [--kl none 0 0.1 0.5 1 2 5] [--drop 0 0.1 0.3 0.5] [--order fixed reversed]
+        [--kl none 0 0.1 0.5 1 2 5] [--drop 0 0.1 0.3 0.5] [--order fixed reversed] [--idle J ...]
         [--variants FIELD=VALUE[,FIELD=VALUE...] ...]
         [--out RUN_DIR/planner_sweep.json]
 """
@@ -48,15 +50,16 @@ from seqwm_jax.train import Trainer, load_config
 
 
 def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
-                    order: Sequence[int] | None = None):
+                    order: Sequence[int] | None = None, idle: int | None = None):
     """Jitted ``(params, key) -> per-episode metrics`` of one planner config, the agents
-    planning in ``order`` (default: by index).
+    planning in ``order`` (default: by index), agent ``idle`` (if any) executing zeros.
 
     Metrics: success (any step), return, length, and the MPPI iterations used, summed over
     alive agent-steps (divide by ``agent_steps`` for the mean).
     """
     n = trainer.spec.num_agents
     order = None if order is None else jnp.asarray(order)
+    override = None if idle is None else (lambda state, acts: acts.at[idle].set(0.0))
 
     def emit(state, acts, info):
         return {"success": state.info["success"],
@@ -65,7 +68,8 @@ def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
     def episode(params, key):
         _, steps = planner_episode(trainer.eval_env, trainer.wm, pcfg, params, key,
                                    length=trainer.spec.episode_length,
-                                   discount=trainer.discount, emit=emit, order=order)
+                                   discount=trainer.discount, emit=emit, order=order,
+                                   override=override)
         alive = steps["alive"]
         length = jnp.sum(alive)
         return dict(episode_sums(steps["summed"], alive), length=length,
@@ -89,9 +93,9 @@ def same_plans(pcfg: PlannerConfig, order: Sequence[int] | None,
 
 def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
                      episodes: int, reps: int, order: Sequence[int] | None = None,
-                     memo: dict | None = None) -> dict:
-    """Success/return/iterations of one variant (``over``: PlannerConfig fields), and the
-    median wall time per control step.
+                     memo: dict | None = None, idle: int | None = None) -> dict:
+    """Success/return/iterations of one variant (``over``: PlannerConfig fields; ``order``
+    and ``idle`` as in :func:`make_evaluation`), and the median wall time per control step.
 
     ``memo`` (a dict kept across calls) holds each canonical variant's compiled evaluation
     and results (:func:`same_plans`): the default sweep names the baseline four times (no
@@ -99,9 +103,9 @@ def evaluate_variant(trainer: Trainer, params: Any, over: dict, key: jax.Array,
     """
     pcfg = dataclasses.replace(trainer.cfg.planner, **over)
     memo = {} if memo is None else memo
-    form = same_plans(pcfg, order, trainer.spec.num_agents)
+    form = (*same_plans(pcfg, order, trainer.spec.num_agents), idle)
     if form not in memo:
-        fn = make_evaluation(trainer, form[0], episodes, form[1])
+        fn = make_evaluation(trainer, form[0], episodes, form[1], idle)
         start = time.perf_counter()
         out = jax.block_until_ready(fn(params, key))  # compiles
         memo[form] = {"fn": fn, "out": out, "first": time.perf_counter() - start, "times": []}
@@ -155,6 +159,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="exec_drop_prob values, each with and without the cache")
     parser.add_argument("--order", nargs="*", default=["fixed", "reversed"],
                         choices=["fixed", "reversed"], help="agent orders to compare")
+    parser.add_argument("--idle", type=int, nargs="*", default=[],
+                        help="agents whose robot stands still (zero actions), one at a time")
     parser.add_argument("--variants", nargs="*", default=[],
                         help="PlannerConfig overrides, one comma-separated set per variant")
     parser.add_argument("--reps", type=int, default=3, help="timed repeats per variant")
@@ -172,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     record = {"run_dir": args.run_dir, "task": cfg.task, "seed_index": args.seed_index,
               "env_steps": env_steps, "episodes": args.episodes,
               "device": jax.devices()[0].device_kind, "kl": [], "drop": [], "order": [],
-              "variants": []}
+              "idle": [], "variants": []}
     out = args.out or os.path.join(args.run_dir, "planner_sweep.json")
 
     def save(section: str, row: dict) -> None:
@@ -193,6 +199,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     for name in args.order:
         order = list(range(n)) if name == "fixed" else list(range(n))[::-1]
         save("order", {"order": name, **run({}, reps=0, order=order)})
+    for agent in args.idle:
+        if not 0 <= agent < n:
+            raise ValueError(f"--idle: agent {agent} is not one of the team's {n}")
+        save("idle", {"idle": agent, **run({}, reps=0, idle=agent)})
     for text in args.variants:
         save("variants", {"variant": text, **run(parse_variant(text, cfg.planner),
                                                  reps=args.reps)})
@@ -204,6 +214,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(markdown(record["drop"], ["exec_drop_prob", "use_cache", "success", "return"]))
     print()
     print(markdown(record["order"], ["order", "success", "return", "length"]))
+    if record["idle"]:
+        print()
+        print(markdown(record["idle"], ["idle", "success", "return", "length"]))
     if record["variants"]:
         print()
         print(markdown(record["variants"], ["variant", "iterations_per_agent_step",

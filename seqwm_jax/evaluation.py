@@ -62,16 +62,17 @@ def start(env: Any, wm: WorldModel, pcfg: PlannerConfig, key: jax.Array,
 
 def planner_episode(env: Any, wm: WorldModel, pcfg: PlannerConfig, params: Any, key: jax.Array,
                     *, length: int, discount: float, emit: Emit,
-                    order: jax.Array | None = None) -> tuple[Any, dict[str, Any]]:
+                    order: jax.Array | None = None,
+                    override: Override | None = None) -> tuple[Any, dict[str, Any]]:
     """Plays one episode of ``length`` steps from a reset drawn with ``key``.
 
     Returns the env state after the reset and :func:`play`'s stacked steps (leading axis
     ``length``, ``"alive"`` among them). ``order`` is the agents' planning order (default by
-    index); ``params`` are one team's (no seed axis).
+    index), ``override`` as in :func:`play`; ``params`` are one team's (no seed axis).
     """
     carry, keys = start(env, wm, pcfg, key, length)
     _, steps = play(env, wm, pcfg, params, carry, keys, discount=discount, emit=emit,
-                    order=order)
+                    order=order, override=override)
     return carry[0], steps
 
 

@@ -184,6 +184,9 @@ def test_evaluation_and_planner_sweep_play_the_same_episodes(cfg, trainer):
     np.testing.assert_array_equal(sweep["length"], trainer.spec.episode_length)
     np.testing.assert_array_equal(sweep["agent_steps"],
                                   trainer.spec.episode_length * trainer.spec.num_agents)
+    # The sweep's idle agent executes zeros: the same episodes score otherwise.
+    idle = make_evaluation(trainer, cfg.planner, cfg.train.eval_episodes, idle=1)(seed0, keys[0])
+    assert not np.allclose(np.asarray(idle["return"]), np.asarray(sweep["return"]))
 
 
 def test_planner_sweep_evaluates_each_way_of_planning_once():
