@@ -12,8 +12,9 @@ agent order, once per variant of the planner config:
   one step) and without it (an empty slot); ``--drop 1`` without the cache plans with no
   messages at all (DecWM's input at test time, with the SeqWM-trained models);
 * ``order``: the fixed agent order against the reversed one (who gives way to whom);
-* ``idle``: agent ``j``'s executed actions replaced by zeros (its robot stands still; it
-  still plans and broadcasts): can the others do the task without it?
+* ``idle``: agent ``j``'s executed actions replaced by zeros (a quadruped's zero velocity
+  command: its robot stands still; it still plans and broadcasts): can the others do the
+  task without it?
 * ``variants``: any PlannerConfig fields, e.g. ``--variants num_samples=512,iterations=6``
   (more search than the team was trained with: does a better plan exist in its own model?),
   timed like the thresholds (``iterations=6,kl_threshold=2``: the early stop at the paper's
@@ -160,7 +161,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--order", nargs="*", default=["fixed", "reversed"],
                         choices=["fixed", "reversed"], help="agent orders to compare")
     parser.add_argument("--idle", type=int, nargs="*", default=[],
-                        help="agents whose robot stands still (zero actions), one at a time")
+                        help="agents that execute zero actions (a quadruped stands still), one "
+                             "at a time")
     parser.add_argument("--variants", nargs="*", default=[],
                         help="PlannerConfig overrides, one comma-separated set per variant")
     parser.add_argument("--reps", type=int, default=3, help="timed repeats per variant")
