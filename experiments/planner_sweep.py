@@ -46,8 +46,13 @@ import jax.numpy as jnp
 
 from experiments.rollout import team_params
 from seqwm_jax.config import PlannerConfig
-from seqwm_jax.evaluation import episode_success, episode_sums, planner_episode
+from seqwm_jax.evaluation import Override, episode_success, episode_sums, planner_episode
 from seqwm_jax.train import Trainer, load_config
+
+
+def idle_override(agent: int) -> Override:
+    """The executed actions with agent ``agent``'s replaced by zeros (its plan is kept)."""
+    return lambda state, acts: acts.at[agent].set(0.0)
 
 
 def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
@@ -60,7 +65,7 @@ def make_evaluation(trainer: Trainer, pcfg: PlannerConfig, episodes: int,
     """
     n = trainer.spec.num_agents
     order = None if order is None else jnp.asarray(order)
-    override = None if idle is None else (lambda state, acts: acts.at[idle].set(0.0))
+    override = None if idle is None else idle_override(idle)
 
     def emit(state, acts, info):
         return {"success": state.info["success"],

@@ -184,9 +184,14 @@ def test_evaluation_and_planner_sweep_play_the_same_episodes(cfg, trainer):
     np.testing.assert_array_equal(sweep["length"], trainer.spec.episode_length)
     np.testing.assert_array_equal(sweep["agent_steps"],
                                   trainer.spec.episode_length * trainer.spec.num_agents)
-    # The sweep's idle agent executes zeros: the same episodes score otherwise.
-    idle = make_evaluation(trainer, cfg.planner, cfg.train.eval_episodes, idle=1)(seed0, keys[0])
-    assert not np.allclose(np.asarray(idle["return"]), np.asarray(sweep["return"]))
+
+
+def test_planner_sweep_idles_one_agent_and_keeps_the_others_actions():
+    # `play` executes an override (the test below); the sweep's zeroes one agent's row only.
+    from experiments.planner_sweep import idle_override
+
+    acts = jnp.arange(1.0, 7.0).reshape(3, 2)
+    np.testing.assert_array_equal(idle_override(1)(None, acts), [[1, 2], [0, 0], [5, 6]])
 
 
 def test_planner_sweep_evaluates_each_way_of_planning_once():
