@@ -253,7 +253,8 @@ def compare_figure(groups: dict[str, Runs], arms: list[tuple[str, list[str]]],
     the mean and 95% band. The pooled seeds must share their evaluation steps."""
     pooled = {label: arm_runs(groups, label, names) for label, names in arms}
     for label, runs in pooled.items():
-        steps = {tuple(row["env_steps"] for row in r[:min(map(len, runs))]) for r in runs}
+        shared = min(map(len, runs))  # the evaluations every seed has, as _aligned reads them
+        steps = {tuple(row["env_steps"] for row in r[:shared]) for r in runs}
         if len(steps) > 1:
             raise ValueError(f"--arms {label}: its seeds evaluate at different steps {steps}")
 
