@@ -630,6 +630,76 @@ class _Carry:
     skipped: jax.Array  # (n,)
 
 
+def _optimizer_step(tx: optax.GradientTransformation, grads: Params, opt_state: Any,
+                    flat_params: dict[str, jax.Array]
+                    ) -> tuple[dict[str, jax.Array], Any, dict[str, jax.Array]]:
+    """One optax step on raveled modules (``{module: (P_module,)}``, :func:`flat_modules`);
+    returns the new flat parameters, the new optimizer state and the flat gradients."""
+    flat_grads = flat_modules(grads)
+    updates, new_state = tx.update(flat_grads, opt_state, flat_params)
+    return optax.apply_updates(flat_params, updates), new_state, flat_grads
+
+
+def _model_step(wm: WorldModel, ucfg: UpdateConfig, tx: optax.GradientTransformation,
+                layout: Layout, p: Params, flat_p: jax.Array, opt_state: Any,
+                x: dict[str, jax.Array], z_target: jax.Array, reward: jax.Array,
+                td: jax.Array, live: jax.Array, dropout_key: jax.Array | None
+                ) -> tuple[Any, ...]:
+    """One agent's world-model step (Eq. 3): the gradient of its model loss w.r.t. the four
+    model modules and one optimizer step. Returns (new flat modules, optimizer state, loss
+    terms, flat gradients)."""
+    (_, out), grads = jax.value_and_grad(
+        lambda q: _model_loss(wm, ucfg, q, x["obs0"], x["actions"], z_target, x["e_roll"],
+                              reward, td, live, dropout_key),
+        has_aux=True)(model_params(p))
+    flat_mp = {k: flat_p[layout.segment(k)] for k in MODEL_KEYS}
+    new_flat, new_state, flat_grads = _optimizer_step(tx, grads, opt_state, flat_mp)
+    return new_flat, new_state, out, flat_grads
+
+
+def _actor_step(wm: WorldModel, ucfg: UpdateConfig, tx: optax.GradientTransformation,
+                layout: Layout, p: Params, flat_p: jax.Array, opt_state: Any,
+                new_model: Params, x: dict[str, jax.Array], live: jax.Array,
+                scale: jax.Array, key: jax.Array) -> tuple[Any, ...]:
+    """One agent's actor step (Eq. 5) at latents of its *updated* encoder, valued by its
+    updated critic (``new_model``), as TD-MPC2's ``update_pi``. Returns (new flat actor,
+    optimizer state, loss terms, flat gradients, the latents (P, B, d))."""
+    actor_s = _slices(ucfg)[0]
+    z_new = jax.lax.stop_gradient(wm.encode(new_model, x["obs_pi"]))
+    (_, out), grads = jax.value_and_grad(
+        lambda act: _actor_loss(wm, ucfg, act, new_model["critic"], z_new[actor_s],
+                                x["e_pi"][actor_s], live, scale, key),
+        has_aux=True)(p["actor"])
+    new_flat, new_state, flat_grads = _optimizer_step(
+        tx, {"actor": grads}, opt_state, {"actor": flat_p[layout.segment("actor")]})
+    return new_flat, new_state, out, flat_grads, z_new
+
+
+def _commit(carry: _Carry, layout: Layout, tau: float, agent: jax.Array, ok: jax.Array,
+            flat_p: jax.Array, new_segments: dict[str, jax.Array], flat_target: jax.Array,
+            model_opt: tuple[Any, Any], actor_opt: tuple[Any, Any],
+            q_scale: tuple[jax.Array, jax.Array]) -> tuple[_Carry, jax.Array]:
+    """Writes agent ``agent``'s step into the carry, atomically: if ``ok`` is false (a
+    non-finite loss or gradient) the agent keeps its parameters, target critic, optimizer
+    states and Q scale, and its skip count goes up. ``model_opt``, ``actor_opt`` and
+    ``q_scale`` are (new, old) pairs. Returns the carry and the agent's flat parameters (P,)."""
+    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
+    flat_p_out = jnp.where(ok, layout.join(new_segments), flat_p)
+    flat_target_out = jnp.where(
+        ok, optax.incremental_update(flat_p_out[layout.segment("critic")], flat_target, tau),
+        flat_target)
+    carry = _Carry(
+        params=jax.lax.dynamic_update_index_in_dim(carry.params, flat_p_out, agent, 0),
+        target_critic=jax.lax.dynamic_update_index_in_dim(carry.target_critic,
+                                                          flat_target_out, agent, 0),
+        model_opt_state=_set_agent(carry.model_opt_state, agent, pick(*model_opt)),
+        actor_opt_state=_set_agent(carry.actor_opt_state, agent, pick(*actor_opt)),
+        q_scale=carry.q_scale.at[agent].set(jnp.where(ok, *q_scale)),
+        skipped=carry.skipped.at[agent].add(jnp.where(ok, 0, 1).astype(jnp.int32)),
+    )
+    return carry, flat_p_out
+
+
 def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layout,
                   carry: _Carry, msgs: TeamMessages, batch: Batch, order: jax.Array,
                   agent: jax.Array, is_last: jax.Array, key: jax.Array
@@ -639,64 +709,34 @@ def _agent_update(wm: WorldModel, ucfg: UpdateConfig, gamma: float, layout: Layo
     k_recv, k_td, k_drop, k_actor, k_bcast = jax.random.split(key, 5)
     flat_p = _take_agent(carry.params, agent, 0)  # (P,)
     p = layout.unflatten(flat_p)
-    critic_layout, critic_seg = layout.sub("critic"), layout.segment("critic")
     flat_target = _take_agent(carry.target_critic, agent, 0)  # (P_critic,)
-    target = critic_layout.unflatten(flat_target)
+    target = layout.sub("critic").unflatten(flat_target)
     m_opt = agent_params(carry.model_opt_state, agent)
     a_opt = agent_params(carry.actor_opt_state, agent)
     scale = carry.q_scale[agent]
     x = _agent_inputs(wm, ucfg, batch, msgs, order, agent, k_recv)
-    actor_s, target_s, boot_s = _slices(ucfg)
+    _, target_s, boot_s = _slices(ucfg)
 
     # TD targets and consistency targets with the parameters before this step (TD-MPC2).
     with jax.named_scope("td_target"):
         z_pi = jax.lax.stop_gradient(wm.encode(p, x["obs_pi"]))  # (P, B, d)
         td = _td_target(wm.inference, ucfg, gamma, p, target, z_pi[boot_s],
                         x["e_pi"][boot_s], batch, k_td)
-
-    # World-model step (Eq. 3), on the raveled modules.
-    dropout_key = k_drop if wm.cfg.dropout > 0 else None
     live = losses.live_mask(batch.ended, ucfg.horizon + 1)  # (H+1, B)
     with jax.named_scope("model_step"):
-        (_, m_out), m_grads = jax.value_and_grad(
-            lambda q: _model_loss(wm, ucfg, q, x["obs0"], x["actions"], z_pi[target_s],
-                                  x["e_roll"], batch.reward[: ucfg.horizon], td, live[:-1],
-                                  dropout_key),
-            has_aux=True)(model_params(p))
-        flat_mp = {k: flat_p[layout.segment(k)] for k in MODEL_KEYS}
-        flat_mg = flat_modules(m_grads)
-        m_updates, m_opt_new = model_tx.update(flat_mg, m_opt, flat_mp)
-        flat_mp_new = optax.apply_updates(flat_mp, m_updates)
+        flat_mp_new, m_opt_new, m_out, flat_mg = _model_step(
+            wm, ucfg, model_tx, layout, p, flat_p, m_opt, x, z_pi[target_s],
+            batch.reward[: ucfg.horizon], td, live[:-1], k_drop if wm.cfg.dropout > 0 else None)
         mp_new = {k: layout.sub(k).unflatten(flat_mp_new[k]) for k in ("encoder", "critic")}
-
-    # Actor step (Eq. 5) with the updated encoder and critic, as TD-MPC2's update_pi.
     with jax.named_scope("actor_step"):
-        z_new = jax.lax.stop_gradient(wm.encode(mp_new, x["obs_pi"]))
-        (_, a_out), a_grads = jax.value_and_grad(
-            lambda act: _actor_loss(wm, ucfg, act, mp_new["critic"], z_new[actor_s],
-                                    x["e_pi"][actor_s], live, scale, k_actor),
-            has_aux=True)(p["actor"])
-        flat_ap = {"actor": flat_p[layout.segment("actor")]}
-        flat_ag = flat_modules({"actor": a_grads})
-        a_updates, a_opt_new = actor_tx.update(flat_ag, a_opt, flat_ap)
-        flat_ap_new = optax.apply_updates(flat_ap, a_updates)
+        flat_ap_new, a_opt_new, a_out, flat_ag, z_new = _actor_step(
+            wm, ucfg, actor_tx, layout, p, flat_p, a_opt, mp_new, x, live, scale, k_actor)
 
-    # NaN/inf guard: the whole agent step is atomic; a skipped agent keeps everything.
     ok = _all_finite(m_out["model_loss"], a_out["actor_loss"], flat_mg, flat_ag)
-    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
-    flat_p_out = jnp.where(ok, layout.join({**flat_mp_new, **flat_ap_new}), flat_p)
-    flat_target_out = jnp.where(
-        ok, optax.incremental_update(flat_p_out[critic_seg], flat_target, ucfg.tau),
-        flat_target)
-    carry = _Carry(
-        params=jax.lax.dynamic_update_index_in_dim(carry.params, flat_p_out, agent, 0),
-        target_critic=jax.lax.dynamic_update_index_in_dim(carry.target_critic,
-                                                          flat_target_out, agent, 0),
-        model_opt_state=_set_agent(carry.model_opt_state, agent, pick(m_opt_new, m_opt)),
-        actor_opt_state=_set_agent(carry.actor_opt_state, agent, pick(a_opt_new, a_opt)),
-        q_scale=carry.q_scale.at[agent].set(jnp.where(ok, a_out["q_scale"], scale)),
-        skipped=carry.skipped.at[agent].add(jnp.where(ok, 0, 1).astype(jnp.int32)),
-    )
+    carry, flat_p_out = _commit(carry, layout, ucfg.tau, agent, ok, flat_p,
+                                {**flat_mp_new, **flat_ap_new}, flat_target,
+                                (m_opt_new, m_opt), (a_opt_new, a_opt),
+                                (a_out["q_scale"], scale))
 
     # Broadcast the new predictions for the successors (the last agent has none).
     if wm.cfg.message_mode != "dec":

@@ -281,6 +281,89 @@ class _AgentPlan(NamedTuple):
     bcast_action: jax.Array      # (H+1, A) broadcast
 
 
+def _sampling_noise(key: jax.Array, iterations: int, num_samples: int, horizon: int,
+                    a_dim: int, cutoff_ratio: float | None) -> tuple[jax.Array, jax.Array]:
+    """Every MPPI iteration's noise in one draw, low-pass filtered in time (App. A.2, Eq. 10),
+    so the loop body holds no RNG and no filter. Returns the noise (K, N_p, H, A), iteration
+    k using row k, and the K keys of the sampled Q heads."""
+    k_noise, k_value = jax.random.split(key)
+    noise = jax.random.normal(k_noise, (iterations, num_samples, horizon, a_dim))
+    return filter_noise(noise, cutoff_ratio, axis=2), jax.random.split(k_value, iterations)
+
+
+def refit_to_elites(actions: jax.Array, values: jax.Array, num_elites: int, temperature: float,
+                    min_std: float, max_std: float
+                    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """MPPI's refit (Eq. 8): the top-``num_elites`` sequences weighted by
+    ``exp(τ (V − max V))``; returns their mean and std (H, A), σ clipped to
+    ``[min_std, max_std]``, and the elites' values (M,), best first.
+
+    actions (N, H, A), values (N,); a NaN value never makes an elite."""
+    values = jnp.nan_to_num(values, nan=-jnp.inf)
+    elite_values, idx = jax.lax.top_k(values, num_elites)
+    elites = actions[idx]                                          # (M, H, A)
+    w = jnp.exp(temperature * (elite_values - elite_values[0]))    # [0] is the max
+    w = w / jnp.sum(w)
+    mean = jnp.einsum("m,mha->ha", w, elites)
+    std = jnp.sqrt(jnp.einsum("m,mha->ha", w, jnp.square(elites - mean)))
+    return mean, jnp.clip(std, min_std, max_std), elite_values
+
+
+class _MPPICarry(NamedTuple):
+    """The MPPI loop's state: iterations run, the early stop's flag, the sampling
+    distribution μ, σ (H, A), its last KL step and the elites' mean and best value."""
+
+    k: jax.Array
+    converged: jax.Array
+    mean: jax.Array
+    std: jax.Array
+    kl: jax.Array
+    elite_mean: jax.Array
+    elite_max: jax.Array
+
+
+def _mppi_start(prev_mean: jax.Array, max_std: float) -> _MPPICarry:
+    """Warm start: last control step's plan one step on (its last step repeated), σ wide."""
+    return _MPPICarry(
+        k=jnp.zeros((), jnp.int32), converged=jnp.zeros((), bool),
+        mean=_shift(prev_mean), std=jnp.full(prev_mean.shape, max_std),
+        kl=jnp.full((), jnp.inf), elite_mean=jnp.zeros(()), elite_max=jnp.zeros(()),
+    )
+
+
+def _mppi_advance(c: _MPPICarry, new_mean: jax.Array, new_std: jax.Array,
+                  elite_values: jax.Array, kl_threshold: float | None) -> _MPPICarry:
+    """Takes one iteration's refit unless the plan had converged (KL early stop).
+
+    The freeze is explicit: a converged plan keeps its μ, σ while a batch (vmap over teams or
+    agents) runs on, so batched and single calls give identical results."""
+    kl = gaussian_kl(new_mean, new_std, c.mean, c.std)
+    live = ~c.converged
+    keep = lambda new, old: jnp.where(live, new, old)  # noqa: E731
+    done = (kl < kl_threshold) if kl_threshold is not None else jnp.zeros((), bool)
+    return _MPPICarry(
+        k=c.k + live.astype(jnp.int32),
+        converged=c.converged | (live & done),
+        mean=keep(new_mean, c.mean), std=keep(new_std, c.std), kl=keep(kl, c.kl),
+        elite_mean=keep(jnp.mean(elite_values), c.elite_mean),
+        elite_max=keep(elite_values[0], c.elite_max),
+    )
+
+
+def _run_mppi(iterate: Any, init: _MPPICarry, iterations: int,
+              kl_threshold: float | None) -> _MPPICarry:
+    """Up to ``iterations`` refits; ``iterate(mean, std, k)`` gives one (μ, σ, elite values).
+
+    Without a threshold the trip count is fixed (``fori_loop``: no per-iteration predicate
+    read back to the host); with one, a ``while_loop`` stops at convergence."""
+    def body(c: _MPPICarry) -> _MPPICarry:
+        return _mppi_advance(c, *iterate(c.mean, c.std, c.k), kl_threshold)
+
+    if kl_threshold is None:
+        return jax.lax.fori_loop(0, iterations, lambda _, c: body(c), init)
+    return jax.lax.while_loop(lambda c: (c.k < iterations) & ~c.converged, body, init)
+
+
 def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Message,
                 prev_mean: jax.Array, key: jax.Array, discount: jax.Array,
                 train: bool) -> _AgentPlan:
@@ -296,76 +379,26 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
     with jax.named_scope("agent_model"):
         model = agent_model(wm, p, obs, as_input(msg), k_model, cfg.reward_pessimism)
     optimism = cfg.value_optimism if train else 0.0  # evaluation plans greedily
-
     if cfg.num_pi_trajs > 0:
         with jax.named_scope("policy_rollouts"):
             pi_actions = _actor_rollouts(model, cfg.num_pi_trajs, horizon, k_actor)
-
-    # Every iteration's noise in one draw, low-pass filtered in time (App. A.2): no RNG and
-    # no filter inside the loop body. (K, N_p, H, A); iteration k uses row k.
     with jax.named_scope("noise"):
-        k_noise, k_value = jax.random.split(k_iter)
-        noise = jax.random.normal(k_noise, (cfg.iterations, cfg.num_samples, horizon, a_dim))
-        noise = filter_noise(noise, cfg.cutoff_ratio, axis=2)
-        value_keys = jax.random.split(k_value, cfg.iterations)
+        noise, value_keys = _sampling_noise(k_iter, cfg.iterations, cfg.num_samples, horizon,
+                                            a_dim, cfg.cutoff_ratio)
 
     def iterate(mean, std, k):
-        """One MPPI iteration: sample, evaluate, refit to the weighted elites (Eq. 8)."""
+        """One MPPI iteration: sample around (μ, σ), value the sequences (Eq. 6), refit."""
         actions = jnp.clip(mean + std * noise[k], -1.0, 1.0)
         if cfg.num_pi_trajs > 0:
             actions = jnp.concatenate([actions, pi_actions], axis=0)
         values = _sequence_values(model, actions, discount, value_keys[k],
                                   optimism)  # (N_p + N_a,)
-        values = jnp.nan_to_num(values, nan=-jnp.inf)  # a NaN sample never becomes an elite
-        elite_values, idx = jax.lax.top_k(values, cfg.num_elites)
-        elites = actions[idx]                                          # (M, H, A)
-        w = jnp.exp(cfg.temperature * (elite_values - elite_values[0]))  # [0] is the max
-        w = w / jnp.sum(w)
-        new_mean = jnp.einsum("m,mha->ha", w, elites)
-        new_std = jnp.sqrt(jnp.einsum("m,mha->ha", w, jnp.square(elites - new_mean)))
-        new_std = jnp.clip(new_std, cfg.min_std, cfg.max_std)
-        return new_mean, new_std, elite_values
+        return refit_to_elites(actions, values, cfg.num_elites, cfg.temperature,
+                               cfg.min_std, cfg.max_std)
 
-    class Carry(NamedTuple):
-        k: jax.Array
-        converged: jax.Array
-        mean: jax.Array
-        std: jax.Array
-        kl: jax.Array
-        elite_mean: jax.Array
-        elite_max: jax.Array
-
-    def cond(c: Carry) -> jax.Array:
-        return (c.k < cfg.iterations) & ~c.converged
-
-    def body(c: Carry) -> Carry:
-        new_mean, new_std, elite_values = iterate(c.mean, c.std, c.k)
-        kl = gaussian_kl(new_mean, new_std, c.mean, c.std)
-        # Explicit freeze: a converged plan keeps its μ, σ while a batch (vmap over teams or
-        # agents) runs on, so batched and single calls give identical results.
-        live = ~c.converged
-        keep = lambda new, old: jnp.where(live, new, old)  # noqa: E731
-        done = (kl < cfg.kl_threshold) if cfg.kl_threshold is not None else jnp.zeros((), bool)
-        return Carry(
-            k=c.k + live.astype(jnp.int32),
-            converged=c.converged | (live & done),
-            mean=keep(new_mean, c.mean), std=keep(new_std, c.std), kl=keep(kl, c.kl),
-            elite_mean=keep(jnp.mean(elite_values), c.elite_mean),
-            elite_max=keep(elite_values[0], c.elite_max),
-        )
-
-    init = Carry(
-        k=jnp.zeros((), jnp.int32), converged=jnp.zeros((), bool),
-        mean=_shift(prev_mean),  # warm start: last plan one step on, last step repeated
-        std=jnp.full((horizon, a_dim), cfg.max_std),
-        kl=jnp.full((), jnp.inf), elite_mean=jnp.zeros(()), elite_max=jnp.zeros(()),
-    )
     with jax.named_scope("mppi_iterations"):
-        if cfg.kl_threshold is None:  # a fixed trip count: no per-iteration predicate readback
-            out = jax.lax.fori_loop(0, cfg.iterations, lambda _, c: body(c), init)
-        else:
-            out = jax.lax.while_loop(cond, body, init)
-
+        out = _run_mppi(iterate, _mppi_start(prev_mean, cfg.max_std), cfg.iterations,
+                        cfg.kl_threshold)
     action = out.mean[0]
     if train:  # explore around the plan: the first step's N(μ_0, σ_0²)
         action = action + out.std[0] * jax.random.normal(k_exec, (a_dim,))
