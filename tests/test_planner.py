@@ -18,7 +18,7 @@ import pytest
 
 from seqwm_jax import math as sm
 from seqwm_jax.config import PlannerConfig, WorldModelConfig
-from seqwm_jax.planner import PlannerState, filter_noise, init_planner_state, plan
+from seqwm_jax.planner import PlannerState, filter_noise, init_planner_state, plan, refit_to_elites
 from seqwm_jax.world_model import EnvSpec, WorldModel
 
 H, A = 3, 2
@@ -197,6 +197,23 @@ def test_filter_removes_energy_above_cutoff():
     high, low = freqs > 0.3, freqs < 0.05
     assert p_out[high].sum() < 0.2 * p_in[high].sum()        # attenuated above the cutoff
     assert p_out[low].sum() > 0.8 * p_in[low].sum()          # passed well below it
+
+
+def test_refit_to_elites_is_eq8():
+    # Five one-step sequences; a NaN value must never be an elite.
+    actions = jnp.asarray([[[0.1]], [[0.8]], [[-0.9]], [[0.4]], [[-0.2]]])  # (N=5, H=1, A=1)
+    values = jnp.asarray([1.0, 3.0, jnp.nan, 2.0, 0.0])
+    # τ = 0: the two elites (0.8 and 0.4) weigh the same.
+    mean, std, elite = refit_to_elites(actions, values, 2, 0.0, 0.05, 2.0)
+    np.testing.assert_allclose(elite, [3.0, 2.0])
+    np.testing.assert_allclose(mean, [[0.6]], rtol=1e-6)
+    np.testing.assert_allclose(std, [[0.2]], rtol=1e-5)
+    # τ = 1: weights e^0 and e^-1; σ below min_std is clipped up to it.
+    mean, std, _ = refit_to_elites(actions, values, 2, 1.0, 0.05, 2.0)
+    w = np.array([1.0, np.exp(-1.0)]) / (1.0 + np.exp(-1.0))
+    np.testing.assert_allclose(mean, [[w @ [0.8, 0.4]]], rtol=1e-6)
+    _, std, _ = refit_to_elites(actions, values, 2, 50.0, 0.05, 2.0)
+    np.testing.assert_allclose(std, [[0.05]])
 
 
 def test_kl_early_stop():
