@@ -420,19 +420,10 @@ def _seed_mean(evals: list[dict[str, float]]) -> dict[str, float]:
     return {k: sum(e[k] for e in evals) / len(evals) for k in evals[0]}
 
 
-def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
-          stop_after_iterations: int | None = None,
-          make_env: EnvFactory | None = None,
-          trainer: Trainer | None = None) -> dict[str, Any]:
-    """Runs (or resumes) a whole training job; returns the final evaluation and the run dir.
-
-    The returned ``eval/*`` figures are means over seeds; ``seeds`` holds each seed's.
-    ``stop_after_iterations`` ends the job early after a checkpoint (tests use it to simulate
-    a killed run); ``make_env(auto_reset)`` replaces ``envs_mjx.make(cfg.task)``; a prebuilt
-    ``trainer`` for the same config reuses its compiled functions.
-    """
-    from seqwm_jax.logger import Logger
-
+def _open_run(cfg: Config, resume: str | None, make_env: EnvFactory | None,
+              trainer: Trainer | None) -> tuple[Trainer, TrainState, str]:
+    """The trainer, its state and the run directory of a new run (its ``config.json``
+    written) or of one resumed from its latest checkpoint (whose traced config must match)."""
     if resume is not None:
         saved = load_config(resume)
         if _traced_part(saved) != _traced_part(cfg):
@@ -450,6 +441,33 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
     else:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump(config_to_json(cfg), f, indent=2)
+    return trainer, ts, run_dir
+
+
+def _evaluate(trainer: Trainer, ts: TrainState, seed: int, iteration: int
+              ) -> list[dict[str, float]]:
+    """Each seed's evaluation of its current team; the keys depend on the iteration only,
+    so a resumed run evaluates as the uninterrupted one would."""
+    k_eval = jax.random.fold_in(jax.random.key(seed + 1), iteration)
+    return _per_seed(jax.device_get(trainer.evaluate(ts.agent.params,
+                                                     trainer.seed_keys(k_eval))),
+                     trainer.cfg.train.num_seeds)
+
+
+def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
+          stop_after_iterations: int | None = None,
+          make_env: EnvFactory | None = None,
+          trainer: Trainer | None = None) -> dict[str, Any]:
+    """Runs (or resumes) a whole training job; returns the final evaluation and the run dir.
+
+    The returned ``eval/*`` figures are means over seeds; ``seeds`` holds each seed's.
+    ``stop_after_iterations`` ends the job early after a checkpoint (tests use it to simulate
+    a killed run); ``make_env(auto_reset)`` replaces ``envs_mjx.make(cfg.task)``; a prebuilt
+    ``trainer`` for the same config reuses its compiled functions.
+    """
+    from seqwm_jax.logger import Logger
+
+    trainer, ts, run_dir = _open_run(cfg, resume, make_env, trainer)
     tc = cfg.train
     loggers = [Logger(d, tc.total_env_steps, progress=progress and k == 0,
                       label=f"{cfg.task} seed {cfg.seed}.{k}" if tc.num_seeds > 1 else cfg.task)
@@ -471,10 +489,7 @@ def train(cfg: Config, *, resume: str | None = None, progress: bool = True,
         done = env_steps >= tc.total_env_steps
         timed_out = tc.time_limit_s is not None and time.time() - start > tc.time_limit_s
         if env_steps >= next_eval or done or timed_out:  # a time-limited job ends evaluated
-            k_eval = jax.random.fold_in(jax.random.key(cfg.seed + 1), it)
-            evals = _per_seed(jax.device_get(trainer.evaluate(ts.agent.params,
-                                                              trainer.seed_keys(k_eval))),
-                              tc.num_seeds)
+            evals = _evaluate(trainer, ts, cfg.seed, it)
             rows = [dict(r, **e) for r, e in zip(rows, evals, strict=True)]
             next_eval += tc.eval_every
         for logger, row in zip(loggers, rows, strict=True):
