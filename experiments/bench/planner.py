@@ -290,8 +290,8 @@ def _table(rows: list[dict], cols: list[str]) -> str:
     return "\n".join([line(cols), line(["-" * wd for wd in widths]), *map(line, cells)])
 
 
-def main() -> None:
-    on_cpu = jax.default_backend() == "cpu"
+def _parser(on_cpu: bool) -> argparse.ArgumentParser:
+    """The command line; its defaults are smaller on a CPU."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--smoke", action="store_true",
                         help="smoke sizes only, small batches, few repetitions (CPU check)")
@@ -339,6 +339,29 @@ def main() -> None:
     parser.add_argument("--profile-batched", action="store_true",
                         help="with --profile, trace the batched (--teams) rows too: where a "
                              "variant's kernel time, not its launches, decides")
+    return parser
+
+
+def _plans(args: argparse.Namespace) -> dict[str, list[tuple]]:
+    """Each section's rows: (size, agents, teams (0: one team unbatched), planner
+    overrides, matmul precision, model variant)."""
+    big, first = args.sizes[-1], args.models[0]
+    variants = [(p, m) for p in args.precisions for m in args.models]
+    return {
+        "latency": [(s, 2, 0, {}, *v) for s in args.sizes for v in variants],
+        "throughput": [(big, 2, t, {}, *v) for t in args.teams for v in variants],
+        "agents": [(big, n, 0, {"mode": m}, "default", first)
+                   for m in ("blocking_free", "sequential") for n in args.agents],
+        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)}, "default",
+                first) for k in args.kl],
+        "horizon_iterations": [(big, 2, 0, {"horizon": h, "iterations": k}, "default", first)
+                               for h in args.horizons for k in args.iterations],
+    }
+
+
+def main() -> None:
+    on_cpu = jax.default_backend() == "cpu"
+    parser = _parser(on_cpu)
     args = parser.parse_args()
     if args.smoke:
         args.sizes, args.teams, args.agents = ["smoke"], [1, 16], [2, 5]
@@ -367,18 +390,7 @@ def main() -> None:
     cols = ["size", "n", "teams", "mode", "horizon", "iterations", "kl_threshold",
             "precision", "model", "ms", "mean_iterations", "team_steps_per_s", "tflops_dense",
             "tflops_executed", "first_call_s"]
-    variants = [(p, m) for p in args.precisions for m in args.models]
-    first = args.models[0]
-    plans = {
-        "latency": [(s, 2, 0, {}, *v) for s in args.sizes for v in variants],
-        "throughput": [(big, 2, t, {}, *v) for t in args.teams for v in variants],
-        "agents": [(big, n, 0, {"mode": m}, "default", first)
-                   for m in ("blocking_free", "sequential") for n in args.agents],
-        "kl": [(big, 2, 0, {"kl_threshold": None if k == "none" else float(k)}, "default",
-                first) for k in args.kl],
-        "horizon_iterations": [(big, 2, 0, {"horizon": h, "iterations": k}, "default", first)
-                               for h in args.horizons for k in args.iterations],
-    }
+    plans = _plans(args)
     check = "agreement" not in args.skip
     if check and len(args.precisions) > 1:
         record["action_agreement"] = action_agreement(
