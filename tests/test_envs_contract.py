@@ -8,6 +8,7 @@ shared by all tests here.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 import envs_mjx
+from envs_mjx import registry
 from envs_mjx.registry import env_class
 
 EPISODE = 6  # short episodes so the auto-reset is exercised within a few steps
@@ -186,6 +188,30 @@ def test_registry_lists_tasks():
     for task in envs_mjx.TASKS:
         cls = env_class(task)
         assert dataclasses.is_dataclass(cls.config_cls)
+
+
+def test_hand_tasks_set_their_cpu_flag_before_jax_starts(monkeypatch):
+    flag = registry.SERIAL_CPU_SCHEDULER
+    jnp.zeros(1).block_until_ready()
+    assert registry._backend_started()  # the private API the check relies on still answers
+    monkeypatch.setattr(registry, "_backend_started", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_foo=1")
+    registry.use_task_xla_flags("gate")  # needs none
+    assert os.environ["XLA_FLAGS"] == "--xla_foo=1"
+    registry.use_task_xla_flags("hands_pen")
+    assert os.environ["XLA_FLAGS"] == f"--xla_foo=1 {flag}"
+    registry.use_task_xla_flags("hands_over")  # there already: not repeated
+    assert os.environ["XLA_FLAGS"] == f"--xla_foo=1 {flag}"
+    own = flag.replace("=false", "=true")  # the user's own value wins
+    monkeypatch.setenv("XLA_FLAGS", own)
+    registry.use_task_xla_flags("hands_pen")
+    assert os.environ["XLA_FLAGS"] == own
+    # Too late (JAX already started, on a CPU): a warning, nothing changed.
+    monkeypatch.setattr(registry, "_backend_started", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with pytest.warns(UserWarning, match="hands_pen.*32 or more envs may hang"):
+        registry.use_task_xla_flags("hands_pen")
+    assert os.environ["XLA_FLAGS"] == ""
 
 
 def test_unknown_task_raises():

@@ -109,10 +109,24 @@ def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict,
     }
 
 
+DEFAULT_TASKS = "gate,gate5,pushbox,shepherd"
+
+
+def _use_tasks_xla_flags(argv: list[str] | None) -> None:
+    """The ``--tasks``' CPU flags (``envs_mjx.use_task_xla_flags``), set before anything
+    starts JAX: XLA reads ``XLA_FLAGS`` then."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--tasks", default=DEFAULT_TASKS)
+    for task in pre.parse_known_args(argv)[0].tasks.split(","):
+        if task in envs_mjx.TASKS:
+            envs_mjx.use_task_xla_flags(task)
+
+
 def main(argv: list[str] | None = None) -> dict:
+    _use_tasks_xla_flags(argv)
     on_gpu = jax.default_backend() == "gpu"
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--tasks", default="gate,gate5,pushbox,shepherd",
+    p.add_argument("--tasks", default=DEFAULT_TASKS,
                    help=f"comma-separated, from {list(envs_mjx.TASKS)}")
     p.add_argument("--sizes", default="256,1024,4096" if on_gpu else "1,32",
                    help="comma-separated batch sizes (number of parallel envs)")
