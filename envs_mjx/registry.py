@@ -16,9 +16,9 @@ SERIAL_CPU_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 Cholesky factorisations (the hands' mass matrices) can run at once; each splits its batch over
 the same intra-op thread pool and waits for its parts, so on a 2-core box both threads wait on
 each other and a hand task stepped 32 or more envs at a time hung every time (jax 0.10.2). Off,
-the same step ran (1,122 env steps/s at 32 envs, 1,532 at 64, 2 cores), but every CPU program
-of the process loses its concurrency (Gate's env step 7,243 → 4,836 env steps/s at 64 envs), so
-only the tasks that need it set it (docs/DECISIONS.md, "The hands' CPU hang")."""
+the same step ran (874 env steps/s at 32 envs, 1,104 at 64, 2 cores), but every CPU program of
+the process loses its concurrency (Gate's env step at 64 envs −26%, 5,820 → 4,320 env steps/s),
+so only the tasks that need it set it (docs/DECISIONS.md, "The hands' CPU hang")."""
 
 
 class TaskEntry(NamedTuple):
