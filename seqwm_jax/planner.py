@@ -410,9 +410,8 @@ def _plan_agent(wm: Any, cfg: PlannerConfig, p: Params, obs: jax.Array, msg: Mes
 
 
 # --------------------------------------------------------------------------- checks
-def _check(wm: Any, cfg: PlannerConfig, params: Params, state: PlannerState, obs: jax.Array,
-           key: jax.Array, discount: Any, order: jax.Array | None) -> None:
-    """Trace-time validation with messages that name the offending input and its shapes."""
+def _check_world_model(wm: Any, cfg: PlannerConfig) -> tuple[int, int, int, int]:
+    """The planner's config type and the world model's interface; returns (n, O, A, d_z)."""
     if not isinstance(cfg, PlannerConfig):
         raise ValueError(f"plan: cfg must be a PlannerConfig, got {type(cfg).__name__}")
     try:
@@ -424,39 +423,56 @@ def _check(wm: Any, cfg: PlannerConfig, params: Params, state: PlannerState, obs
     if mode not in ("seq", "dec"):
         raise ValueError(f"plan: message_mode {mode!r} is not supported by the planner "
                          "(supported: 'seq', 'dec')")
-    obs_shape = tuple(np.shape(obs))
-    if obs_shape != (n, o_dim):
-        raise ValueError(
-            f"plan: obs must be one team's observations of shape (num_agents, obs_size) = "
-            f"({n}, {o_dim}), got {obs_shape}; vmap plan over teams for a batch")
+    return n, o_dim, a_dim, d_z
+
+
+def _check_params(wm: Any, params: Params, n: int) -> None:
+    """Team params: a leading agent axis on every leaf; for a WorldModel, init_team's tree."""
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         shape = tuple(np.shape(leaf))
         if not shape or shape[0] != n:
             raise ValueError(
                 f"plan: params{jax.tree_util.keystr(path)} has shape {shape}: team params "
                 f"need a leading agent axis of size num_agents={n} (WorldModel.init_team)")
-    if isinstance(wm, WorldModel):
-        want = jax.eval_shape(wm.init_team, jax.random.key(0))
-        if jax.tree.structure(want) != jax.tree.structure(params):
-            raise ValueError("plan: params do not have the structure of "
-                             "world_model.init_team(key)")
-        for (path, w), g in zip(jax.tree_util.tree_leaves_with_path(want),
-                                jax.tree.leaves(params), strict=True):
-            if tuple(w.shape) != tuple(np.shape(g)):
-                raise ValueError(
-                    f"plan: params{jax.tree_util.keystr(path)} has shape {tuple(np.shape(g))}, "
-                    f"but this world model expects {tuple(w.shape)}")
-    h = cfg.horizon
-    expect = {"mean": (n, h, a_dim), "cache_latent": (n, h + 1, d_z),
-              "cache_action": (n, h + 1, a_dim), "cache_valid": (n,)}
+    if not isinstance(wm, WorldModel):
+        return
+    want = jax.eval_shape(wm.init_team, jax.random.key(0))
+    if jax.tree.structure(want) != jax.tree.structure(params):
+        raise ValueError("plan: params do not have the structure of world_model.init_team(key)")
+    for (path, w), g in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(params),
+                            strict=True):
+        if tuple(w.shape) != tuple(np.shape(g)):
+            raise ValueError(
+                f"plan: params{jax.tree_util.keystr(path)} has shape {tuple(np.shape(g))}, "
+                f"but this world model expects {tuple(w.shape)}")
+
+
+def _check_state(state: PlannerState, horizon: int, n: int, a_dim: int, d_z: int) -> None:
+    """The planner state's type and shapes (init_planner_state's)."""
     if not isinstance(state, PlannerState):
         raise ValueError(f"plan: state must be a PlannerState, got {type(state).__name__}")
+    expect = {"mean": (n, horizon, a_dim), "cache_latent": (n, horizon + 1, d_z),
+              "cache_action": (n, horizon + 1, a_dim), "cache_valid": (n,)}
     for name, shape in expect.items():
         got = tuple(np.shape(getattr(state, name)))
         if got != shape:
             raise ValueError(
-                f"plan: state.{name} has shape {got}, expected {shape} for n={n}, H={h}, "
-                f"A={a_dim}, d_z={d_z}; make it with init_planner_state(world_model, cfg)")
+                f"plan: state.{name} has shape {got}, expected {shape} for n={n}, "
+                f"H={horizon}, A={a_dim}, d_z={d_z}; make it with "
+                f"init_planner_state(world_model, cfg)")
+
+
+def _check(wm: Any, cfg: PlannerConfig, params: Params, state: PlannerState, obs: jax.Array,
+           key: jax.Array, discount: Any, order: jax.Array | None) -> None:
+    """Trace-time validation with messages that name the offending input and its shapes."""
+    n, o_dim, a_dim, d_z = _check_world_model(wm, cfg)
+    obs_shape = tuple(np.shape(obs))
+    if obs_shape != (n, o_dim):
+        raise ValueError(
+            f"plan: obs must be one team's observations of shape (num_agents, obs_size) = "
+            f"({n}, {o_dim}), got {obs_shape}; vmap plan over teams for a batch")
+    _check_params(wm, params, n)
+    _check_state(state, cfg.horizon, n, a_dim, d_z)
     key_shape = tuple(np.shape(key))
     typed = jnp.issubdtype(getattr(key, "dtype", np.float32), jax.dtypes.prng_key)
     if (typed and key_shape != ()) or (not typed and key_shape != (2,)):
