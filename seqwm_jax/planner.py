@@ -36,6 +36,7 @@ through those methods directly.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -350,7 +351,8 @@ def _mppi_advance(c: _MPPICarry, new_mean: jax.Array, new_std: jax.Array,
     )
 
 
-def _run_mppi(iterate: Any, init: _MPPICarry, iterations: int,
+def _run_mppi(iterate: Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, ...]],
+              init: _MPPICarry, iterations: int,
               kl_threshold: float | None) -> _MPPICarry:
     """Up to ``iterations`` refits; ``iterate(mean, std, k)`` gives one (μ, σ, elite values).
 
