@@ -127,6 +127,7 @@ class WorldModelConfig:
     Under ``vmap`` over 128 teams (training's collection) it times the same (102.4 ms):
     XLA:GPU's layouts absorb the copies between the team and member axes that XLA:CPU
     inserts (on the CPU, at smoke sizes, its timings are mixed; docs/PERFORMANCE.md).
+    Batches of 256 teams or more plan 2-4% faster without it (H100).
     Training's update is unchanged. A saved config.json
     from before this field existed loads as False."""
 

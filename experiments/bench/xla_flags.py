@@ -13,9 +13,12 @@ first training iteration of the default preset compiles for ~111 s on an H200, a
 Gate's 15-minute target, and the question is how much of that autotuning is and what it
 costs at run time (each row gives both: the timed figure and the first call); it was 13 s of
 the 73 and cost 4-7x at run time (H200, 2026-12-20). ``parallel_compile`` asks the other way
-round: XLA compiles a GPU program's LLVM module on one thread unless told otherwise, and the
-lent host has 16 cores, so whether splitting it shortens the first call without changing
-the program (the run-time figures and losses should match ``default``'s).
+round: whether compiling with 16 threads (the lent host's cores) shortens the first call
+without changing the program (the run-time figures and losses should match ``default``'s).
+It gave 69 against 72 s for the trainer's first call (H100, 2026-12-22), noise-sized. The
+XLA of jax 0.11.2 no longer knows ``--xla_gpu_enable_llvm_module_compilation_parallelism``
+(it aborts at start-up: "Unknown flag in XLA_FLAGS"), so the variant sets only
+``--xla_gpu_force_compilation_parallelism``.
 
     python -m experiments.bench.xla_flags --out $OUT/xla_flags \\
         --planner "--sizes paper --teams 1 128 --skip agents kl matmul" \\
@@ -42,8 +45,7 @@ VARIANTS = {
     "loops": f"--xla_gpu_enable_command_buffer={_GRAPHED},WHILE,CONDITIONAL",
     "none": "--xla_gpu_enable_command_buffer=",
     "autotune0": "--xla_gpu_autotune_level=0",
-    "parallel_compile": "--xla_gpu_enable_llvm_module_compilation_parallelism=true "
-                        "--xla_gpu_force_compilation_parallelism=16",
+    "parallel_compile": "--xla_gpu_force_compilation_parallelism=16",
 }
 """Variant name -> flags appended to ``XLA_FLAGS`` (``default``: XLA's own)."""
 
