@@ -214,6 +214,15 @@ def test_hand_tasks_set_their_cpu_flag_before_jax_starts(monkeypatch):
     assert os.environ["XLA_FLAGS"] == ""
 
 
+def test_cpu_scheduler_hang_reproducer_runs():
+    # The hang itself is random (2 of 12 trials at the script's defaults); this checks the
+    # script's program runs and is counted, at sizes too small to hang.
+    from experiments import cpu_scheduler_hang
+    hung = cpu_scheduler_hang.main(["--trials", "1", "--settings", "off", "--batch", "2",
+                                    "--n", "4", "--length", "2", "--timeout-s", "300"])
+    assert hung == {"off": 0}
+
+
 def test_unknown_task_raises():
     with pytest.raises(ValueError, match="valid tasks.*gate"):
         envs_mjx.make("gaet")
