@@ -164,15 +164,35 @@ def hand_xml(visual_meshes: bool = False) -> str:
     shared = ET.fromstring((root_dir / "shared.xml").read_text())
     robot = ET.fromstring((root_dir / "robot.xml").read_text())
     asset_xml = ET.fromstring("<x>" + (root_dir / "shared_asset.xml").read_text() + "</x>")
-    _strip_prefix(shared)
-    _strip_prefix(robot)
-    _strip_prefix(asset_xml)
+    for tree in (shared, robot, asset_xml):
+        _strip_prefix(tree)
 
     model = ET.Element("mujoco", model="shadow_hand")
     ET.SubElement(model, "compiler", angle="radian", autolimits="true")
+    model.append(_edited_defaults(_child(shared, "default")))
+    model.append(_deduplicated_contacts(_child(shared, "contact")))
+    model.append(_coupling_tendons(_child(shared, "tendon")))
+    actuator = _child(shared, "actuator")
+    for act in actuator:
+        act.attrib.pop("user", None)
+    model.append(actuator)
+    if visual_meshes:
+        model.append(_visual_mesh_assets(asset_xml, root_dir.parent / "stls" / "hand"))
+    world = ET.SubElement(model, "worldbody")
+    world.append(_edited_hand_bodies(_child(robot, "body"), visual_meshes))
+    return ET.tostring(model, encoding="unicode")
 
-    default = shared.find("default")
-    assert default is not None
+
+def _child(tree: ET.Element, tag: str) -> ET.Element:
+    """``tree``'s first ``tag`` child; the gymnasium-robotics files always have one."""
+    element = tree.find(tag)
+    if element is None:
+        raise ValueError(f"the Shadow-hand MJCF has no <{tag}> (gymnasium-robotics changed?)")
+    return element
+
+
+def _edited_defaults(default: ET.Element) -> ET.Element:
+    """The default classes without materials, with MJX-friendly contact and joint settings."""
     for el in default.iter():
         el.attrib.pop("material", None)
     for cls in default.iter("default"):
@@ -195,45 +215,45 @@ def hand_xml(visual_meshes: bool = False) -> str:
             geom.set("conaffinity", str(HAND_CONAFFINITY))
             geom.set("group", "0")
             geom.set("rgba", "0.35 0.45 0.6 1")
-    model.append(default)
+    return default
 
-    contact = shared.find("contact")
-    assert contact is not None
+
+def _deduplicated_contacts(contact: ET.Element) -> ET.Element:
+    """The explicit contact pairs, each once (the original lists C_lfdistal-C_rfdistal twice)."""
     seen = set()
     for pair in list(contact):
         key = frozenset((pair.get("geom1"), pair.get("geom2")))
-        if key in seen:  # the original lists C_lfdistal-C_rfdistal twice
+        if key in seen:
             contact.remove(pair)
         seen.add(key)
-    model.append(contact)
+    return contact
 
-    tendon = shared.find("tendon")
-    assert tendon is not None
+
+def _coupling_tendons(tendon: ET.Element) -> ET.Element:
+    """Only the four ``*J1c`` distal couplings; the other fixed tendons restate joint limits."""
     for fixed in list(tendon):
         if not fixed.get("name", "").endswith("J1c"):
             tendon.remove(fixed)
         else:
             fixed.attrib.pop("user", None)
-    model.append(tendon)
+    return tendon
 
-    actuator = shared.find("actuator")
-    assert actuator is not None
-    for act in actuator:
-        act.attrib.pop("user", None)
-    model.append(actuator)
 
-    if visual_meshes:
-        stl_dir = root_dir.parent / "stls" / "hand"
-        asset = ET.SubElement(model, "asset")
-        for mesh in asset_xml.iter("mesh"):
-            if mesh.get("name") == "forearm_cvx":
-                continue
-            mesh.set("file", str(stl_dir / mesh.get("file")))
-            asset.append(mesh)
+def _visual_mesh_assets(asset_xml: ET.Element, stl_dir: pathlib.Path) -> ET.Element:
+    """An ``<asset>`` of the STL visual meshes by absolute path (the forearm collider is a box)."""
+    asset = ET.Element("asset")
+    for mesh in asset_xml.iter("mesh"):
+        if mesh.get("name") == "forearm_cvx":
+            continue
+        mesh.set("file", str(stl_dir / mesh.get("file")))
+        asset.append(mesh)
+    return asset
 
-    world = ET.SubElement(model, "worldbody")
-    mount = robot.find("body")
-    assert mount is not None
+
+def _edited_hand_bodies(mount: ET.Element, visual_meshes: bool) -> ET.Element:
+    """The hand's body tree at the origin: the forearm a box, the thumb's visual boxes and
+    touch sites gone, the mesh geoms kept only with ``visual_meshes``, fingertip and palm
+    sites added."""
     mount.set("pos", "0 0 0")
     mount.set("euler", "0 0 0")  # the scene frame carries the mount orientation
     for body in mount.iter("body"):
@@ -260,8 +280,7 @@ def hand_xml(visual_meshes: bool = False) -> str:
             ET.SubElement(body, "site", name=name[:2] + "tip", pos=_fmt(FINGERTIP_SITE_OFFSET))
         if name == "palm":
             ET.SubElement(body, "site", name="palm_center", pos=_fmt(PALM_CENTER_OFFSET))
-    world.append(mount)
-    return ET.tostring(model, encoding="unicode")
+    return mount
 
 
 def _fmt(v: Sequence[float]) -> str:
