@@ -216,11 +216,12 @@ def test_hand_tasks_set_their_cpu_flag_before_jax_starts(monkeypatch):
 
 def test_cpu_scheduler_hang_reproducer_runs():
     # The hang itself is random (2 of 12 trials at the script's defaults); this checks the
-    # script's program runs and is counted, at sizes too small to hang.
+    # script's program runs at sizes too small to hang, and that a trial still running at
+    # its timeout counts as hung.
     from experiments import cpu_scheduler_hang
-    hung = cpu_scheduler_hang.main(["--trials", "1", "--settings", "off", "--batch", "2",
-                                    "--n", "4", "--length", "2", "--timeout-s", "300"])
-    assert hung == {"off": 0}
+    tiny = ["--trials", "1", "--settings", "off", "--batch", "2", "--n", "4", "--length", "2"]
+    assert cpu_scheduler_hang.main([*tiny, "--timeout-s", "300"]) == {"off": 0}
+    assert cpu_scheduler_hang.main([*tiny, "--timeout-s", "0.01"]) == {"off": 1}
 
 
 def test_unknown_task_raises():
