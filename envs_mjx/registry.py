@@ -13,12 +13,14 @@ from typing import Any, NamedTuple
 
 SERIAL_CPU_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 """XLA:CPU's concurrency-optimised scheduler off. With it on, two of MJX's batched LAPACK
-Cholesky factorisations (the hands' mass matrices) can run at once; each splits its batch over
-the same intra-op thread pool and waits for its parts, so on a 2-core box both threads wait on
-each other and a hand task stepped 32 or more envs at a time hung every time (jax 0.10.2). Off,
-the same step ran (874 env steps/s at 32 envs, 1,104 at 64, 2 cores), but every CPU program of
-the process loses its concurrency (Gate's env step at 64 envs −26%, 5,820 → 4,320 env steps/s),
-so only the tasks that need it set it (docs/DECISIONS.md, "The hands' CPU hang")."""
+calls can run at once (gdb caught the hands' mass-matrix Cholesky factorisations; without
+MuJoCo two triangular solves hang the same way, ``experiments/cpu_scheduler_hang.py``); each
+splits its batch over the same intra-op thread pool and waits for its parts, so on a 2-core
+box both threads wait on each other and a hand task stepped 32 or more envs at a time hung
+every time (jax 0.10.2). Off, the same step ran (874 env steps/s at 32 envs, 1,104 at 64, 2
+cores), but every CPU program of the process loses its concurrency (Gate's env step at 64
+envs −26%, 5,820 → 4,320 env steps/s), so only the tasks that need it set it
+(docs/DECISIONS.md, "The hands' CPU hang")."""
 
 
 class TaskEntry(NamedTuple):

@@ -46,9 +46,9 @@ jax.block_until_ready(run(tuple(spd(jax.random.key(i)) for i in range(streams)))
 
 def trial(program: str, scheduler_on: bool, timeout_s: float) -> bool:
     """Runs ``program`` on the CPU in a fresh process; True when it finished in time."""
+    flag = f"{SCHEDULER_FLAG}={str(scheduler_on).lower()}"
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
-                         f"{SCHEDULER_FLAG}={str(scheduler_on).lower()}".strip())
+               XLA_FLAGS=" ".join(f for f in (os.environ.get("XLA_FLAGS", ""), flag) if f))
     try:
         done = subprocess.run([sys.executable, "-c", program], env=env, timeout=timeout_s,
                               capture_output=True, text=True)
