@@ -6,6 +6,7 @@ import jax.numpy as jnp
 from experiments.bench.hlo import (
     census,
     instruction_scopes,
+    kernel_bytes,
     kernel_kind,
     loop_census,
     matmul_flops,
@@ -175,3 +176,49 @@ def test_relayouts_count_loop_trips_and_the_bytes_moved():
     assert relayouts(_RELAYOUT_LOOP, min_elements=64) == {
         "count": 6, "bytes": 2 * (4 * 128 * 4 + 128 * 4 + 64 * 2)}
     assert relayouts(_RELAYOUT_LOOP)["count"] == 10
+
+
+def test_kernel_bytes_count_loop_trips_and_only_the_slices_a_loop_reads():
+    x = jnp.ones((256, 256))  # 256 KiB
+    xs = jnp.ones((8, 256, 256))
+    size = 256 * 256 * 4
+
+    def f(xs, y):
+        y = jax.lax.fori_loop(0, 10, lambda i, y: jnp.tanh(y * 2.0 + 1.0), y)
+        return jax.lax.scan(lambda y, x: (jnp.tanh(y + x), None), y, xs)[0]
+
+    moved = kernel_bytes(jax.jit(f).lower(xs, x).compile().as_text())
+    # 10 trips reading and writing y; 8 reading y and one slice of xs (not all of it),
+    # writing y; XLA may add a few copies of y around the loops.
+    fused = 10 * 2 * size + 8 * 3 * size
+    assert fused <= moved["total"] <= fused + 4 * size
+
+
+# A fusion updating a slice of its buffer in place, and a cuBLAS call with its workspace.
+_IN_PLACE = """%fused_update (buffer: f32[64,1024], row: f32[1,1024], i: s32[]) -> f32[64,1024] {
+  %buffer = f32[64,1024]{1,0} parameter(0)
+  %row = f32[1,1024]{1,0} parameter(1)
+  %i = s32[] parameter(2)
+  %zero = s32[] constant(0)
+  %twice = f32[1,1024]{1,0} add(%row, %row)
+  ROOT %dus = f32[64,1024]{1,0} dynamic-update-slice(%buffer, %twice, %i, %zero)
+}
+
+ENTRY %main (b: f32[64,1024], r: f32[1,1024], i: s32[], w: f32[1024,1024]) -> f32[64,1024] {
+  %b = f32[64,1024]{1,0} parameter(0)
+  %r = f32[1,1024]{1,0} parameter(1)
+  %i = s32[] parameter(2)
+  %w = f32[1024,1024]{1,0} parameter(3)
+  %u = f32[64,1024]{1,0} fusion(%b, %r, %i), kind=kLoop, calls=%fused_update
+  %g = (f32[64,1024]{1,0}, s8[33554432]{0}) custom-call(%u, %w), \
+custom_call_target="__cublas$lt$matmul"
+  ROOT %o = f32[64,1024]{1,0} get-tuple-element(%g), index=0
+}
+"""
+
+
+def test_kernel_bytes_of_in_place_updates_and_library_calls():
+    moved = kernel_bytes(_IN_PLACE)
+    update = 1024 * 4 + 1024 * 4 + 4        # the row read, the row written, the index
+    gemm = 64 * 1024 * 4 * 2 + 1024 * 1024 * 4  # operands and result, not the workspace
+    assert moved == {"total": update + gemm, "kind/elementwise": update, "kind/gemm": gemm}

@@ -31,7 +31,7 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from experiments.bench.hlo import census, instruction_scopes, loop_census
+from experiments.bench.hlo import census, instruction_scopes, kernel_bytes, loop_census
 
 PLANNER_SCOPES = ("agent_model", "policy_rollouts", "noise", "mppi_iterations", "broadcast")
 UPDATE_SCOPES = ("initial_messages", "td_target", "model_step", "actor_step",
@@ -109,10 +109,12 @@ def attribute_dir(directory: str, calls: int,
 
 def print_hlo(path: str, phases: Sequence[str] = PLANNER_SCOPES + UPDATE_SCOPES
               + TRAINER_SCOPES) -> None:
-    """The census per phase and the loops of a saved HLO text (gzipped or not)."""
+    """The census per phase, the bytes its kernels move per call (by phase and kernel kind)
+    and the loops of a saved HLO text (gzipped or not)."""
     with (gzip.open if path.endswith(".gz") else open)(path, "rt") as f:
         hlo = f.read()
     print(census(hlo, phases))
+    print({k: f"{v / 1e6:.1f} MB" for k, v in sorted(kernel_bytes(hlo, phases).items())})
     for loop in loop_census(hlo):
         print(f"loop {loop['body']}: {loop['trips']} trips x {loop['per_trip']} launches "
               f"{loop['kinds']}")

@@ -260,3 +260,113 @@ def loop_census(hlo_text: str) -> list[dict]:
                           "per_trip": sum(kinds.values()), "kinds": dict(kinds)})
             todo.append(body)
     return loops
+
+
+# ------------------------------------------------------------------ bytes one call moves
+_TYPED = re.compile(r"(\w+)\[([\d,]*)\]")
+_OPERANDS = re.compile(r"%([\w.\-]+)")
+_SLICING = (" dynamic-slice(", " slice(", " gather(")
+
+
+def _type_bytes(type_text: str) -> int:
+    """Bytes of an HLO type: ``f32[536,512]{1,0}`` or a tuple of them."""
+    return sum(math.prod(_dims(dims)) * _ELEMENT_BYTES.get(kind, 4)
+               for kind, dims in _TYPED.findall(type_text) if kind in _ELEMENT_BYTES)
+
+
+def _output_type(line: str) -> str:
+    """The output type of an instruction line: ``f32[...]{...}`` or a whole ``(...)`` tuple."""
+    rest = line.split(" = ", 1)[1]
+    if not rest.startswith("("):
+        return rest.split(" ", 1)[0]
+    depth = 0
+    for i, char in enumerate(rest):
+        depth += {"(": 1, ")": -1}.get(char, 0)
+        if depth == 0:
+            return rest[: i + 1]
+    return rest
+
+
+def _operands(line: str) -> list[str]:
+    """The operand names of an instruction line (its first parenthesised list)."""
+    rest = line.split(" = ", 1)[1][len(_output_type(line)):]
+    return _OPERANDS.findall(rest[rest.index("("): rest.index(")") + 1])
+
+
+def _roots(hlo_text: str) -> dict[str, str]:
+    """Each computation's ``ROOT`` instruction name."""
+    roots, name = {}, None
+    for line in hlo_text.splitlines():
+        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+            head = line.split()
+            name = (head[1] if head[0] == "ENTRY" else head[0]).lstrip("%")
+        elif name is not None and line.lstrip().startswith("ROOT "):
+            roots[name] = _name(line.strip().removeprefix("ROOT "))
+    return roots
+
+
+def _fusion_traffic(body: list[str], root: str, operand_bytes: list[int],
+                    output_bytes: int) -> int:
+    """The bytes one fusion reads and writes: each operand in full, except one that the
+    fused computation only slices (only the slices are read), and an in-place
+    ``dynamic-update-slice`` root (its update is written, the buffer it updates is neither
+    read nor written in full)."""
+    lines = {_name(x): x for x in body}
+    params = {int(re.search(r" parameter\((\d+)\)", x).group(1)): _name(x)
+              for x in body if " parameter(" in x}
+    buffer = None
+    if " dynamic-update-slice(" in lines[root]:
+        target, update = _operands(lines[root])[:2]
+        output_bytes = _type_bytes(_output_type(lines[update]))
+        buffer = target
+    total = output_bytes
+    for index, full in enumerate(operand_bytes):
+        name = params.get(index)
+        if name is None or name == buffer:
+            continue
+        users = [x for x in body if name in _operands(x)]
+        if users and all(any(s in x for s in _SLICING) and _operands(x)[0] == name
+                         for x in users):
+            total += sum(_type_bytes(_output_type(x)) for x in users)
+        else:
+            total += full
+    return total
+
+
+def kernel_bytes(hlo_text: str, scopes: Sequence[str] = ()) -> dict[str, int]:
+    """The device-memory bytes one call's kernels read and write, every loop trip counted
+    (the costliest branch of a conditional): each top-level instruction reads its operands
+    and writes its output, a fusion as one kernel (what it computes inside stays on chip),
+    sliced operands and in-place updates counted by the part they touch
+    (:func:`_fusion_traffic`), a cuBLAS call without its workspace. Not a floor, which reads
+    each input once, but the traffic this compiled program asks for: the bytes term of its
+    time. ``{"total", "kind/<kernel_kind>", "scope/<scope>"}`` (scopes as in :func:`census`)."""
+    comps, entry = _computations(hlo_text)
+    roots = _roots(hlo_text)
+    types = {_name(x): _output_type(x) for lines in comps.values() for x in lines}
+    scope = _scopes(comps, scopes) if scopes else {}
+
+    def visit(line: str, shapes: dict, trips: int, total: collections.Counter) -> None:
+        if _FREE.search(line):
+            return
+        reads = [_type_bytes(types.get(op, "")) for op in _operands(line)]
+        written = _type_bytes(_output_type(line))
+        if 'custom_call_target="__cublas' in line:   # (result, workspace): the result only
+            written = _type_bytes(_TYPED.search(_output_type(line)).group(0))
+        if " fusion(" in line:
+            callee = re.search(r"calls=%?([\w.\-]+)", line).group(1)
+            moved = _fusion_traffic(comps[callee], roots[callee], reads, written)
+        elif " dynamic-slice(" in line:
+            moved = 2 * written
+        elif " dynamic-update-slice(" in line:
+            moved = 2 * _type_bytes(types.get(_operands(line)[1], ""))
+        else:
+            moved = written + sum(reads)
+        total["total"] += trips * moved
+        total["kind/" + kernel_kind(line)] += trips * moved
+        if scopes:
+            total["scope/" + scope.get(_name(line), "other")] += trips * moved
+
+    counts: collections.Counter = collections.Counter()
+    _walk(comps, entry, 1, visit, counts, enter_fusions=False)
+    return dict(counts)

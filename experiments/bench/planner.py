@@ -45,8 +45,8 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench import ModelVariant, median_ms, model_variant, provenance, variant_label
-from experiments.bench.attribute import attribute_dir
-from experiments.bench.hlo import relayouts
+from experiments.bench.attribute import PLANNER_SCOPES, attribute_dir
+from experiments.bench.hlo import kernel_bytes, relayouts
 from experiments.bench.trace import describe, trace_calls
 from seqwm_jax.config import PlannerConfig, WorldModelConfig
 from seqwm_jax.planner import init_planner_state, plan
@@ -250,6 +250,7 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
         if args.dump_hlo else None
     if hlo is not None:
         profile["relayouts"] = relayouts(hlo, RELAYOUT_FLOOR)
+        profile["kernel_bytes"] = kernel_bytes(hlo, PLANNER_SCOPES)
     # Single-team rows by default, where launches dominate; batched ones on request.
     if args.profile is not None and (teams == 0 or args.profile_batched):
         directory = os.path.join(args.profile,

@@ -38,7 +38,8 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench import model_overrides, model_variant, provenance, variant_label
-from experiments.bench.attribute import attribute_dir
+from experiments.bench.attribute import TRAINER_SCOPES, UPDATE_SCOPES, attribute_dir
+from experiments.bench.hlo import kernel_bytes
 from experiments.bench.trace import describe, trace_calls
 from seqwm_jax.config import preset
 from seqwm_jax.train import PRETRAIN, SEED, TRAIN, Trainer
@@ -69,14 +70,20 @@ def _profile(trainer: Trainer, ts, phase: int, repeats: int, directory: str):
     return ts, summary
 
 
-def _dump_hlo(trainer: Trainer, ts, directory: str) -> None:
-    """The training iteration's optimised HLO (``iteration.hlo.txt``; the timed calls compiled
-    it, so this is a cache hit), for ``experiments.bench.attribute`` to name the phase of each
-    traced kernel."""
+def _dump_hlo(trainer: Trainer, ts, directory: str) -> dict:
+    """Writes the training iteration's optimised HLO (``iteration.hlo.txt``; the timed calls
+    compiled it, so this is a cache hit), for ``experiments.bench.attribute`` to name the phase
+    of each traced kernel; returns the bytes its kernels move
+    (``experiments.bench.hlo.kernel_bytes``): per iteration of the training phase by phase,
+    and per update (what runs inside ``agent.update``, its optimiser steps and per-agent
+    parameter slices included, over the iteration's updates)."""
     hlo = trainer.iteration.lower(ts, jnp.int32(TRAIN)).compile().as_text()
     os.makedirs(directory, exist_ok=True)
     with open(os.path.join(directory, "iteration.hlo.txt"), "w") as f:
         f.write(hlo)
+    update = kernel_bytes(hlo, ("_update",))["scope/_update"]
+    return {"per_iteration": kernel_bytes(hlo, UPDATE_SCOPES + TRAINER_SCOPES),
+            "per_update": update / trainer.num_updates}
 
 
 def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
@@ -99,8 +106,8 @@ def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
             ts, profile[name] = _profile(trainer, ts, phase, repeats,
                                          os.path.join(profile_dir, name))
         if dump_hlo:  # one program serves both phases (the phase is an argument)
-            _dump_hlo(trainer, ts, profile_dir)
-            for name in profile:  # each kernel's phase, read here: the traces are large
+            profile["kernel_bytes"] = _dump_hlo(trainer, ts, profile_dir)
+            for name in ("pretrain", "train"):  # each kernel's phase: the traces are large
                 found = attribute_dir(os.path.join(profile_dir, name), repeats)
                 profile[name]["phases"] = found["kernels"]
         profile = {"profile": profile}
@@ -163,7 +170,10 @@ def main() -> None:
               f"{r['end_to_end_env_steps_per_s']:.0f}; first call "
               f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
         for phase, prof in r.get("profile", {}).items():
-            print("\n".join(describe(prof, phase)), flush=True)
+            if phase == "kernel_bytes":
+                print(f"kernels move {prof['per_update'] / 1e9:.2f} GB per update", flush=True)
+            else:
+                print("\n".join(describe(prof, phase)), flush=True)
         with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
             json.dump(result, f, indent=2)
 
