@@ -105,3 +105,25 @@ def median_ms(fn, carry, reps: int, warmup: int = 1) -> tuple[float, Any]:
         carry = jax.block_until_ready(fn(carry))
         times.append(time.perf_counter() - start)
     return 1e3 * statistics.median(times), carry
+
+
+def measured_bandwidth(num_floats: int) -> float:
+    """The device's copy bandwidth, bytes/s: ``x + 1`` reads and writes ``num_floats``
+    float32s (median of 5 after a warm-up), the unit of a memory floor and of
+    ``experiments.bench.hlo.kernel_bytes``'s time (both count bytes read plus written)."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.zeros((num_floats,), jnp.float32)
+    f = jax.jit(lambda a: a + 1.0)
+    ms, _ = median_ms(lambda _: f(x), None, reps=5)
+    return 2 * 4 * num_floats / (ms * 1e-3)
+
+
+def copy_bandwidth() -> float:
+    """:func:`measured_bandwidth` at the size the benchmarks use: 1 GiB on an accelerator,
+    where smaller copies do not reach the ceiling (H100: 0.77, 1.76 and 2.50 TB/s at 64 MiB,
+    256 MiB and 1 GiB), 16 MiB on a CPU."""
+    import jax
+
+    return measured_bandwidth(2**22 if jax.default_backend() == "cpu" else 2**28)

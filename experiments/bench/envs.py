@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import mujoco
 
 import envs_mjx
-from experiments.bench import median_ms, provenance
+from experiments.bench import copy_bandwidth, provenance
 
 
 def _parse_value(text: str) -> Any:
@@ -60,15 +60,6 @@ def data_bytes_per_env(data, batch: int) -> int:
     what a substep must at least read and write once, the memory floor's unit."""
     leaves = [x for x in jax.tree_util.tree_leaves(data) if hasattr(x, "nbytes")]
     return sum(int(x.nbytes) for x in leaves) // batch
-
-
-def measured_bandwidth(num_floats: int) -> float:
-    """The device's copy bandwidth, bytes/s: ``x + 1`` reads and writes ``num_floats``
-    float32s (median of 5 after a warm-up)."""
-    x = jnp.zeros((num_floats,), jnp.float32)
-    f = jax.jit(lambda a: a + 1.0)
-    ms, _ = median_ms(lambda _: f(x), None, reps=5)
-    return 2 * 4 * num_floats / (ms * 1e-3)
 
 
 def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict,
@@ -152,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
     header = f"{'task':10s} {'batch':>6s} {'env steps/s':>12s} {'agent steps/s':>14s} " \
              f"{'ms/step':>9s} {'floor ms':>9s} {'compile s':>9s}"
     print(f"device: {dev.device_kind} ({jax.default_backend()}, {os.cpu_count()} CPUs)")
-    bandwidth = measured_bandwidth(2**28 if on_gpu else 2**22)
+    bandwidth = copy_bandwidth()
     print(f"copy bandwidth {bandwidth / 1e9:.0f} GB/s")
     print(header)
     report = {

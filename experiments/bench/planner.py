@@ -44,7 +44,14 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from experiments.bench import ModelVariant, median_ms, model_variant, provenance, variant_label
+from experiments.bench import (
+    ModelVariant,
+    copy_bandwidth,
+    median_ms,
+    model_variant,
+    provenance,
+    variant_label,
+)
 from experiments.bench.attribute import PLANNER_SCOPES, attribute_dir
 from experiments.bench.hlo import kernel_bytes, relayouts
 from experiments.bench.trace import describe, trace_calls
@@ -384,6 +391,9 @@ def main() -> None:
         with open(args.out, "w") as f:
             json.dump(record, f, indent=1)
 
+    if args.dump_hlo:  # the unit of each row's kernel_bytes time
+        record["copy_bandwidth_gbps"] = copy_bandwidth() / 1e9
+        print(f"copy bandwidth {record['copy_bandwidth_gbps']:.0f} GB/s")
     if "matmul" not in args.skip:
         record["matmul_tflops_fp32"] = matmul_tflops(1024 if on_cpu else 8192)
         print(f"matmul fp32 (default precision): {record['matmul_tflops_fp32']:.3g} TFLOP/s")
@@ -409,6 +419,9 @@ def main() -> None:
         rows = record[name] = []
         for size, n, teams, over, precision, model in runs:
             rows.append(bench_one(size, n, teams, over, args, precision, model))
+            if "kernel_bytes" in rows[-1]:
+                rows[-1]["kernel_bytes_ms"] = (rows[-1]["kernel_bytes"]["total"]
+                                               / record["copy_bandwidth_gbps"] / 1e6)
             if name == "kl":
                 rows[-1]["time_saved_vs_first"] = 1.0 - rows[-1]["ms"] / rows[0]["ms"]
             table = _table(rows[-1:], cols).splitlines()

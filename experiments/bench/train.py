@@ -37,7 +37,13 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments.bench import model_overrides, model_variant, provenance, variant_label
+from experiments.bench import (
+    copy_bandwidth,
+    model_overrides,
+    model_variant,
+    provenance,
+    variant_label,
+)
 from experiments.bench.attribute import TRAINER_SCOPES, UPDATE_SCOPES, attribute_dir
 from experiments.bench.hlo import kernel_bytes
 from experiments.bench.trace import describe, trace_calls
@@ -81,9 +87,11 @@ def _dump_hlo(trainer: Trainer, ts, directory: str) -> dict:
     os.makedirs(directory, exist_ok=True)
     with open(os.path.join(directory, "iteration.hlo.txt"), "w") as f:
         f.write(hlo)
-    update = kernel_bytes(hlo, ("_update",))["scope/_update"]
+    update = kernel_bytes(hlo, ("_update",))["scope/_update"] / trainer.num_updates
+    bandwidth = copy_bandwidth()
     return {"per_iteration": kernel_bytes(hlo, UPDATE_SCOPES + TRAINER_SCOPES),
-            "per_update": update / trainer.num_updates}
+            "per_update": update, "copy_bandwidth_gbps": bandwidth / 1e9,
+            "per_update_ms": 1e3 * update / bandwidth}
 
 
 def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
@@ -171,7 +179,9 @@ def main() -> None:
               f"{r['first_call_s']:.0f} s; losses {r['losses']}", flush=True)
         for phase, prof in r.get("profile", {}).items():
             if phase == "kernel_bytes":
-                print(f"kernels move {prof['per_update'] / 1e9:.2f} GB per update", flush=True)
+                print(f"kernels move {prof['per_update'] / 1e9:.2f} GB per update: "
+                      f"{prof['per_update_ms']:.2f} ms at the measured "
+                      f"{prof['copy_bandwidth_gbps']:.0f} GB/s", flush=True)
             else:
                 print("\n".join(describe(prof, phase)), flush=True)
         with open(args.out, "w") as f:  # after every variant: a cut run keeps rows
