@@ -21,6 +21,7 @@ from typing import Any, Literal
 MessageMode = Literal["seq", "dec", "cen"]
 TwoHotSpace = Literal["symlog", "value"]
 LayerNormForm = Literal["fast", "two_pass"]
+ActivationDtype = Literal["float32", "bfloat16"]
 PlannerMode = Literal["sequential", "blocking_free"]
 MatmulPrecision = Literal["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"]
 
@@ -114,7 +115,8 @@ class WorldModelConfig:
     parameters (``networks.SplitDense``). Backpropagation then forms input gradients only for
     the inputs that carry one (the latent in the model loss, the action in the actor's)
     instead of the full 1,552-wide input: 14% fewer update FLOPs at paper sizes
-    (docs/PERFORMANCE.md), at the price of three matmuls per first layer; not yet timed.
+    (docs/PERFORMANCE.md), at the price of three matmuls per first layer. Timed level
+    (H100: 87.7 against 88.6 updates/s): the update waits on memory traffic, not FLOPs.
     Planning, TD targets and messages keep the concatenated layers (``WorldModel.inference``)."""
 
     stack_planner_networks: bool = True
@@ -131,10 +133,21 @@ class WorldModelConfig:
     Training's update is unchanged. A saved config.json
     from before this field existed loads as False."""
 
+    activation_dtype: ActivationDtype = "float32"
+    """The dtype of the hidden layers' activations, in training and planning alike.
+    'bfloat16': every hidden layer's matmul reads bf16 inputs and weights (the parameters
+    stay float32) and writes bf16, its LayerNorm computes its statistics in float32 and
+    writes bf16, Mish runs in bf16; every network's output (latents, logits, actions) is
+    float32. Why: the update and the batched planner are bound by the bytes their kernels
+    move, nearly all of it float32 activations and their gradients (H100: 22.9 GB per
+    update, 82% of its time; docs/PERFORMANCE.md, "Bytes"); bf16 halves them. Not yet timed
+    on a GPU, so off."""
+
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
                   "num_reward_heads", "input_pad_multiple")
         _one_of(self, "layer_norm", ("fast", "two_pass"))
+        _one_of(self, "activation_dtype", ("float32", "bfloat16"))
         if self.latent_dim % self.simnorm_dim:
             raise ValueError(
                 f"WorldModelConfig.latent_dim ({self.latent_dim}) must be a multiple of "

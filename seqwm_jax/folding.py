@@ -231,14 +231,16 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     # The first layer's Dense is the side-by-side kernels below: only its LayerNorm stacks.
     layers = [{"LayerNorm_0": members_of(names[0], "LayerNorm_0")},
               *(members_of(n) for n in names[1:])]
-    out = NormedLinear(wm.cfg.latent_dim, "simnorm", simnorm_dim=wm.cfg.simnorm_dim, norm=norm)
+    out = NormedLinear(wm.cfg.latent_dim, "simnorm", simnorm_dim=wm.cfg.simnorm_dim, norm=norm,
+                       dtype=wm.activation_dtype)
     out_params = p["dynamics"][f"NormedLinear_{len(names)}"]
     kernel_za = side_by_side(stack(dyn.rows_za, rew.rows_za, 0))
     kernel_a = side_by_side(stack(dyn.rows_a, rew.rows_a, 0))
     bias0 = stack(dyn.bias0, rew.bias0, 0)                        # (M, w), outside the loops
 
     def run(kernel, bias, x):
-        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm)
+        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm,
+                           wm.activation_dtype)
         z_next = out.apply({"params": out_params}, h[0])
         heads = member_dense(rew_tree["Dense_0"], h[1:])          # (R, N, bins)
         return z_next, wm.score_reward_heads(heads, pessimism)
@@ -257,7 +259,8 @@ def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
 
     def q_logits(z, a):
         x = pad_features(concat(z, a), multiple)
-        h = stacked_hidden(layers, kernel, crit.bias[0], x, wm.cfg.layer_norm)
+        h = stacked_hidden(layers, kernel, crit.bias[0], x, wm.cfg.layer_norm,
+                           wm.activation_dtype)
         return member_dense(tree["Dense_0"], h)
 
     return q_logits

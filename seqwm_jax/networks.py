@@ -8,6 +8,7 @@ leading agent axis, which ``lax.scan`` over the agent sequence indexes directly.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -36,6 +37,11 @@ def pad_features(x: jax.Array, multiple: int) -> jax.Array:
     return zero_pad(x, padding(x.shape[-1], multiple))
 
 
+def cast(x: jax.Array, dtype: Any) -> jax.Array:
+    """``x`` in ``dtype`` (``x`` itself when ``dtype`` is None: the layer's default)."""
+    return x if dtype is None else x.astype(dtype)
+
+
 def zero_padded_init(init: Callable, pad: int) -> Callable:
     """A kernel initialiser: ``init`` on the first ``in - pad`` rows of an ``(in, out)`` kernel
     (the values it would draw without padding), zeros on the last ``pad`` rows. The padded
@@ -54,23 +60,30 @@ class TwoPassLayerNorm(nn.Module):
     the function and parameters (``scale``, ``bias``) of ``nn.LayerNorm()``, whose variance is
     ``E[x²] − E[x]²``. Centred first and scaled last, it is two chained reductions whose
     means each have one user, the pattern XLA's GPU normalisation rewriter fuses
-    (docs/PERFORMANCE.md); flax's form compiles to three kernels per LayerNorm there."""
+    (docs/PERFORMANCE.md); flax's form compiles to three kernels per LayerNorm there.
+    Statistics in float32 whatever ``x``'s dtype; the output in ``dtype`` (None: float32),
+    as ``nn.LayerNorm(dtype=...)``."""
 
     epsilon: float = 1e-6
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         scale = self.param("scale", nn.initializers.ones, (x.shape[-1],))
         bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],))
+        x = x.astype(jnp.float32)
         centred = x - jnp.mean(x, axis=-1, keepdims=True)
         variance = jnp.mean(jnp.square(centred), axis=-1, keepdims=True)
-        return centred * jax.lax.rsqrt(variance + self.epsilon) * scale + bias
+        return cast(centred * jax.lax.rsqrt(variance + self.epsilon) * scale + bias, self.dtype)
 
 
-def layer_norm(form: str) -> nn.Module:
-    """A LayerNorm of ``WorldModelConfig.layer_norm``'s form, named as flax names its own
-    (``LayerNorm_0`` in a compact module with one), so both forms have one parameter tree."""
-    return TwoPassLayerNorm(name="LayerNorm_0") if form == "two_pass" else nn.LayerNorm()
+def layer_norm(form: str, dtype: Any = None) -> nn.Module:
+    """A LayerNorm of ``WorldModelConfig.layer_norm``'s form writing ``dtype`` (None: float32
+    for float32 inputs), named as flax names its own (``LayerNorm_0`` in a compact module with
+    one), so both forms have one parameter tree."""
+    if form == "two_pass":
+        return TwoPassLayerNorm(dtype=dtype, name="LayerNorm_0")
+    return nn.LayerNorm(dtype=dtype)
 
 
 Inputs = jax.Array | tuple[jax.Array, ...]
@@ -83,33 +96,38 @@ class SplitDense(nn.Module):
     function, but backpropagation forms an input gradient only for the parts that carry one
     (a concatenation's is the full width, most of it then dropped), and a part shared by
     every sample (no batch axes) is multiplied once and broadcast. ``pad_rows``: trailing
-    kernel rows no part meets (the padding of the concatenated form)."""
+    kernel rows no part meets (the padding of the concatenated form); ``dtype``: of the
+    computation, as ``nn.Dense``'s (None: the inputs')."""
 
     features: int
     kernel_init: Callable = nn.initializers.lecun_normal()
     pad_rows: int = 0
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, parts: tuple[jax.Array, ...]) -> jax.Array:
         widths = [part.shape[-1] for part in parts]
         kernel = self.param("kernel", self.kernel_init,
                             (sum(widths) + self.pad_rows, self.features))
-        out = self.param("bias", nn.initializers.zeros, (self.features,))
+        out = cast(self.param("bias", nn.initializers.zeros, (self.features,)), self.dtype)
         start = 0
         for part, width in zip(parts, widths, strict=True):
             if width:
-                out = out + part @ kernel[start: start + width]
+                out = out + cast(part, self.dtype) @ cast(kernel[start: start + width],
+                                                          self.dtype)
             start += width
         return out
 
 
-def dense(features: int, kernel_init: Callable, pad_rows: int, x: Inputs) -> jax.Array:
+def dense(features: int, kernel_init: Callable, pad_rows: int, x: Inputs,
+          dtype: Any = None) -> jax.Array:
     """A first (or any) layer's affine map of ``x``: :class:`SplitDense` for parts, else
-    ``nn.Dense``; both named ``Dense_0``, the same parameters either way."""
+    ``nn.Dense``; both named ``Dense_0``, the same parameters either way. ``dtype``: of the
+    matmul and its output (None: promoted from the input's and the float32 kernel's)."""
     init = zero_padded_init(kernel_init, pad_rows)
     if isinstance(x, tuple):
-        return SplitDense(features, init, pad_rows, name="Dense_0")(x)
-    return nn.Dense(features, kernel_init=init)(x)
+        return SplitDense(features, init, pad_rows, dtype, name="Dense_0")(x)
+    return nn.Dense(features, kernel_init=init, dtype=dtype)(x)
 
 
 def activate(x: jax.Array, activation: str, simnorm_dim: int = 8) -> jax.Array:
@@ -120,7 +138,9 @@ def activate(x: jax.Array, activation: str, simnorm_dim: int = 8) -> jax.Array:
 class NormedLinear(nn.Module):
     """Dense -> optional dropout -> LayerNorm -> activation ('mish' or 'simnorm').
     ``pad_rows``: trailing input features that are zero padding (:func:`zero_padded_init`);
-    ``norm``: the LayerNorm's form (:func:`layer_norm`)."""
+    ``norm``: the LayerNorm's form (:func:`layer_norm`); ``dtype``: of the matmul and the
+    activations it writes (``WorldModelConfig.activation_dtype``; None: float32). A SimNorm
+    layer (a network's latent output) normalises and writes float32 whatever ``dtype``."""
 
     features: int
     activation: str = "mish"
@@ -128,13 +148,16 @@ class NormedLinear(nn.Module):
     simnorm_dim: int = 8
     pad_rows: int = 0
     norm: str = "fast"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Inputs, train: bool = False) -> jax.Array:
-        x = dense(self.features, nn.initializers.lecun_normal(), self.pad_rows, x)
+        x = dense(self.features, nn.initializers.lecun_normal(), self.pad_rows, x, self.dtype)
         if self.dropout > 0.0:
             x = nn.Dropout(self.dropout, deterministic=not train)(x)
-        return activate(layer_norm(self.norm)(x), self.activation, self.simnorm_dim)
+        latent = self.activation == "simnorm"
+        x = layer_norm(self.norm, None if latent else self.dtype)(x)
+        return activate(x, self.activation, self.simnorm_dim)
 
 
 class MLP(nn.Module):
@@ -149,6 +172,9 @@ class MLP(nn.Module):
     are zeros, so the function and the other rows' initial values are those of 1 (no padding).
     ``norm``: every LayerNorm's form (:func:`layer_norm`). The input may be a tuple of parts
     (:class:`SplitDense` for the first layer; the same parameters as their concatenation).
+    ``dtype``: of the hidden layers' matmuls and activations (:class:`NormedLinear`); the
+    output is float32 either way (a plain head promotes its input to its float32 kernel's
+    dtype).
     """
 
     hidden: Sequence[int]
@@ -159,6 +185,7 @@ class MLP(nn.Module):
     zero_out: bool = False
     input_multiple: int = 1
     norm: str = "fast"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Inputs, train: bool = False) -> jax.Array:
@@ -169,11 +196,12 @@ class MLP(nn.Module):
             x = pad_features(x, self.input_multiple)
         for i, width in enumerate(self.hidden):
             x = NormedLinear(width, dropout=self.dropout if i == 0 else 0.0,
-                             pad_rows=pad if i == 0 else 0, norm=self.norm)(x, train)
+                             pad_rows=pad if i == 0 else 0, norm=self.norm,
+                             dtype=self.dtype)(x, train)
         pad = 0 if self.hidden else pad
         if self.out_activation is not None:
             return NormedLinear(self.out, self.out_activation, simnorm_dim=self.simnorm_dim,
-                                pad_rows=pad, norm=self.norm)(x)
+                                pad_rows=pad, norm=self.norm, dtype=self.dtype)(x)
         init = nn.initializers.zeros if self.zero_out else nn.initializers.lecun_normal()
         return dense(self.out, init, pad, x)
 
@@ -188,6 +216,7 @@ class Ensemble(nn.Module):
     zero_out: bool = True
     input_multiple: int = 1
     norm: str = "fast"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Inputs, train: bool = False) -> jax.Array:
@@ -199,7 +228,8 @@ class Ensemble(nn.Module):
             axis_size=self.num,
         )
         return stacked(self.hidden, self.out, dropout=self.dropout, zero_out=self.zero_out,
-                       input_multiple=self.input_multiple, norm=self.norm)(x, train)
+                       input_multiple=self.input_multiple, norm=self.norm,
+                       dtype=self.dtype)(x, train)
 
 
 def concat(*xs: jax.Array) -> jax.Array:
@@ -238,22 +268,23 @@ def side_by_side(kernel: jax.Array) -> jax.Array:
 
 
 def stacked_hidden(layers: Sequence[dict], first_kernel: jax.Array, first_bias: jax.Array,
-                   x: jax.Array, norm: str) -> jax.Array:
+                   x: jax.Array, norm: str, dtype: Any = None) -> jax.Array:
     """The hidden layers of M networks that read the same ``x (..., in)``: ``-> (M, ..., w)``.
 
     ``layers``: each hidden ``NormedLinear``'s params stacked on (M, ...), in order (the
     first's ``Dense_0`` is ignored, and so is its dropout: inference); ``first_kernel (in, M·w)``
     (:func:`side_by_side`) and ``first_bias (M, w)`` replace it, so a caller may fold shared
-    inputs into the bias. The same function as each network's own hidden layers."""
+    inputs into the bias. The same function as each network's own hidden layers (``dtype``
+    as theirs, :class:`NormedLinear`)."""
     m, w = first_bias.shape
-    h = (x @ first_kernel).reshape(*x.shape[:-1], m, w) + first_bias
-    h = jnp.moveaxis(h, -2, 0)
+    h = (cast(x, dtype) @ cast(first_kernel, dtype)).reshape(*x.shape[:-1], m, w)
+    h = jnp.moveaxis(h + cast(first_bias, dtype), -2, 0)
 
     def normalise(params, h):
-        return activate(layer_norm(norm).apply({"params": params}, h), "mish")
+        return activate(layer_norm(norm, dtype).apply({"params": params}, h), "mish")
 
     h = jax.vmap(normalise)(layers[0]["LayerNorm_0"], h)
-    layer = NormedLinear(w, norm=norm)
+    layer = NormedLinear(w, norm=norm, dtype=dtype)
     for params in layers[1:]:
         h = jax.vmap(lambda params, h: layer.apply({"params": params}, h))(params, h)
     return h

@@ -55,8 +55,16 @@ class WorldModel:
 
     @property
     def _layout(self) -> dict:
-        """The options every network shares: input padding and the LayerNorm's form."""
-        return {"input_multiple": self.cfg.input_pad_multiple, "norm": self.cfg.layer_norm}
+        """The options every network shares: input padding, the LayerNorm's form and the
+        activations' dtype."""
+        return {"input_multiple": self.cfg.input_pad_multiple, "norm": self.cfg.layer_norm,
+                "dtype": self.activation_dtype}
+
+    @property
+    def activation_dtype(self) -> jnp.dtype | None:
+        """The hidden layers' dtype (``WorldModelConfig.activation_dtype``); None for float32,
+        the layers' own default, so the float32 model is the program it always was."""
+        return jnp.bfloat16 if self.cfg.activation_dtype == "bfloat16" else None
 
     @property
     def inference(self) -> WorldModel:

@@ -18,6 +18,7 @@ from seqwm_jax.config import Config, TrainConfig, env_overrides, preset
     ({"model.two_hot_space": "linear"}, "WorldModelConfig.two_hot_space"),
     ({"model.num_reward_heads": 0}, "WorldModelConfig.num_reward_heads"),
     ({"model.input_pad_multiple": 0}, "WorldModelConfig.input_pad_multiple"),
+    ({"model.activation_dtype": "float16"}, "WorldModelConfig.activation_dtype"),
     ({"planner.reward_pessimism": -1.0}, "PlannerConfig.reward_pessimism"),
     ({"planner.reward_pessimism": 1.0}, "WorldModelConfig.num_reward_heads"),  # needs 2+ heads
 ])

@@ -311,19 +311,23 @@ SPLIT_WM = WorldModel(dataclasses.replace(WM.cfg, split_first_layer=True), WM.sp
 UNSTACKED_WM = WorldModel(dataclasses.replace(WM.cfg, stack_planner_networks=False), WM.spec)
 UNSTACKED_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
                                                        stack_planner_networks=False), WM.spec)
+# Hidden activations in bf16: the fold and the stacking round differently, so to bf16's
+# precision (8 bits of mantissa) only.
+BF16_WM = WorldModel(dataclasses.replace(WM.cfg, activation_dtype="bfloat16"), WM.spec)
 
 
 @pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5), (UNPADDED_WM, 0.0),
                                           (SPLIT_WM, 0.0), (UNSTACKED_WM, 0.0),
-                                          (UNSTACKED_ENSEMBLE_WM, 1.5)],
+                                          (UNSTACKED_ENSEMBLE_WM, 1.5), (BF16_WM, 0.0)],
                          ids=["one_reward_head", "pessimistic_reward_heads", "unpadded_inputs",
-                              "split_first_layer", "unstacked", "unstacked_reward_heads"])
+                              "split_first_layer", "unstacked", "unstacked_reward_heads",
+                              "bf16_activations"])
 def test_folded_fast_path_equals_public_methods(wm, pessimism):
     """The shared-input folding computes the same functions as WorldModel's methods, with
     the paper's single reward head, with a pessimistic ensemble of heads, with unpadded
     network inputs (the others are padded, the default), with split first layers and with
     every planner network on its own (one head, and the pessimistic ensemble; the others
-    stack them, the default)."""
+    stack them, the default), and with bf16 activations (to bf16's rounding)."""
     from seqwm_jax.folding import folded_model, generic_model
     from seqwm_jax.planner import _actor_rollouts, _broadcast, _sequence_values
 
@@ -345,8 +349,9 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
 
     fast, slow = run(p, obs, e, acts)
     assert float(jnp.std(fast[0])) > 1e-3                   # the values are not degenerate
+    tol = 3e-2 if wm.cfg.activation_dtype == "bfloat16" else 1e-4
     for f, s in zip(jax.tree.leaves(fast), jax.tree.leaves(slow), strict=True):
-        np.testing.assert_allclose(f, s, atol=1e-4, rtol=1e-4)
+        np.testing.assert_allclose(f, s, atol=tol, rtol=tol)
     if pessimism:  # and the penalty is there: the pessimistic values lie below the mixture's
         plain = jax.jit(lambda p: _sequence_values(generic_model(wm, p, obs, e, k), acts,
                                                    0.9, k))(p)

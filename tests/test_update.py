@@ -448,3 +448,25 @@ def test_split_first_layers_give_the_same_update(state0, batch):
         np.testing.assert_allclose(got_m[name], want_m[name], rtol=1e-4, atol=1e-6)
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_bf16_activations_give_nearly_the_float32_update_and_learn(state0, batch):
+    """``activation_dtype='bfloat16'``: the hidden layers compute and store bf16 (their
+    matmuls read bf16 and write bf16), the networks' outputs stay float32, and the update is
+    float32's to bf16 rounding: the same state, batch and key give losses within a few
+    percent. Trained on the fixed batch it learns as float32 does."""
+    bf16 = WorldModel(dataclasses.replace(model_cfg("seq"), activation_dtype="bfloat16"), SPEC)
+    jaxpr = jax.make_jaxpr(lambda p, o: bf16.encode(p, o))(
+        jax.tree.map(lambda x: x[0], state0.params), batch.obs[0, :, 0])
+    dots = [e.outvars[0].aval.dtype for e in jaxpr.jaxpr.eqns if e.primitive.name == "dot_general"]
+    assert jnp.bfloat16 in dots and jaxpr.out_avals[0].dtype == jnp.float32
+    key = jax.random.key(3)
+    _, want = run("seq", state0, batch, key)
+    state, first = fast_update(bf16, UCFG, state0, batch, key)
+    for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss"):
+        np.testing.assert_allclose(first[name], want[name], rtol=5e-2, atol=1e-3)
+    for i in range(1, 100):
+        state, m = fast_update(bf16, UCFG, state, batch, jax.random.key(i))
+    for name in ("consistency_loss", "reward_loss", "value_loss"):
+        assert float(m[name]) < 0.7 * float(first[name]), (name, float(first[name]), m[name])
+    assert float(m["skipped_total"]) == 0

@@ -95,7 +95,9 @@ def _dump_hlo(trainer: Trainer, ts, directory: str) -> dict:
 
 
 def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
-                  dump_hlo: bool = False) -> dict:
+                  hlo_dir: str | None = None) -> dict:
+    """One variant's rates; with ``profile_dir`` its traced iterations, with ``hlo_dir`` its
+    optimised HLO and the bytes its kernels move (and, traced too, each kernel's phase)."""
     tc = cfg.train
     trainer = Trainer(cfg)
     start = time.perf_counter()
@@ -113,12 +115,12 @@ def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
         for name, phase in (("pretrain", PRETRAIN), ("train", TRAIN)):
             ts, profile[name] = _profile(trainer, ts, phase, repeats,
                                          os.path.join(profile_dir, name))
-        if dump_hlo:  # one program serves both phases (the phase is an argument)
-            profile["kernel_bytes"] = _dump_hlo(trainer, ts, profile_dir)
-            for name in ("pretrain", "train"):  # each kernel's phase: the traces are large
-                found = attribute_dir(os.path.join(profile_dir, name), repeats)
-                profile[name]["phases"] = found["kernels"]
-        profile = {"profile": profile}
+    if hlo_dir is not None:  # one program serves both phases (the phase is an argument)
+        profile["kernel_bytes"] = _dump_hlo(trainer, ts, hlo_dir)
+        for name in ("pretrain", "train") if profile_dir is not None else ():
+            found = attribute_dir(os.path.join(profile_dir, name), repeats)  # traces are large
+            profile[name]["phases"] = found["kernels"]
+    profile = {"profile": profile} if profile else {}
     return {**profile, "num_seeds": tc.num_seeds, "precision": tc.matmul_precision,
             "num_envs": tc.num_envs, "steps_per_iter": tc.steps_per_iter,
             "batch_size": cfg.update.batch_size, "horizon": cfg.update.horizon,
@@ -151,7 +153,8 @@ def main() -> None:
                         help="trace the first variant's iterations into DIR and summarise them")
     parser.add_argument("--dump-hlo", action="store_true",
                         help="with --profile: also write the iteration's optimised HLO beside "
-                             "each trace (iteration.hlo.txt)")
+                             "each trace (iteration.hlo.txt), and record every variant's "
+                             "kernel bytes (the later variants' HLO in DIR/variant<k>)")
     args = parser.parse_args()
     base = preset(args.preset, task=args.task)
     result = {**provenance(), "task": args.task,
@@ -166,9 +169,12 @@ def main() -> None:
                             "train.seed_steps": max(base.train.seed_steps,
                                                     n * base.train.steps_per_iter)},
                          **model_overrides(model))
-        first = not result["variants"]
-        r = {**bench_variant(cfg, args.repeats, args.profile if first else None,
-                             args.dump_hlo), "model": variant_label(model),
+        first, k = not result["variants"], len(result["variants"])
+        hlo_dir = None
+        if args.dump_hlo and args.profile:
+            hlo_dir = args.profile if first else os.path.join(args.profile, f"variant{k}")
+        r = {**bench_variant(cfg, args.repeats, args.profile if first else None, hlo_dir),
+             "model": variant_label(model),
              "pad": cfg.model.input_pad_multiple, "layer_norm": cfg.model.layer_norm}
         result["variants"].append(r)
         print(f"seeds {seeds} {precision} model {variant_label(model)} envs {n}: "
