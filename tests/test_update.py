@@ -465,7 +465,7 @@ def test_bf16_activations_give_nearly_the_float32_update_and_learn(state0, batch
     state, first = fast_update(bf16, UCFG, state0, batch, key)
     for name in ("consistency_loss", "reward_loss", "value_loss", "actor_loss"):
         np.testing.assert_allclose(first[name], want[name], rtol=5e-2, atol=1e-3)
-    for i in range(1, 100):
+    for i in range(1, 40):  # float32's test takes 150; these losses are below 0.6x by 40
         state, m = fast_update(bf16, UCFG, state, batch, jax.random.key(i))
     for name in ("consistency_loss", "reward_loss", "value_loss"):
         assert float(m[name]) < 0.7 * float(first[name]), (name, float(first[name]), m[name])

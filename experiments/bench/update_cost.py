@@ -5,7 +5,10 @@ traced from shapes only (``jax.eval_shape``; nothing is allocated at the preset'
 compiled for the local backend, and its optimised HLO walked with every loop trip counted
 (``experiments.bench.hlo``). The agents and the horizon are ``lax.scan`` loops, and
 XLA's ``cost_analysis`` counts a loop body once, so its figures (kept as ``xla_*``, with its
-"bytes accessed") are those of one agent and one horizon step of each loop. The broadcast to
+"bytes accessed") are those of one agent and one horizon step of each loop; ``kernel_gbytes``
+is the traffic of the compiled program with every trip counted (``hlo.kernel_bytes``, the
+costliest branches: on the CPU a proxy of the GPU's, whose fusions differ; the GPU's own is
+``experiments.bench.train --dump-hlo``'s). The broadcast to
 the successors is a conditional skipped for the last agent, so the count is its cheapest
 branches plus ``(n - 1) / n`` of the broadcast. Each ``--variants`` entry is
 ``n_step:td_lambda``, so the cost of the targets' bootstraps shows beside the default:
@@ -13,6 +16,7 @@ branches plus ``(n - 1) / n`` of the broadcast. Each ``--variants`` entry is
     python -m experiments.bench.update_cost --preset default --task gate \
         --variants 1:1 20:1 20:0.8 --out experiments/results/bench/update_cost_cpu.json
     python -m experiments.bench.update_cost --variants 20:1 --models '' split_first_layer=True
+    python -m experiments.bench.update_cost --variants 20:1 --models '' activation_dtype=bfloat16
 
 Run it on the CPU backend (a GPU compile turns the dots into cuBLAS calls the walk does not
 read); the FLOPs are those of the traced program on either. The ``unaligned_gflop`` column is
@@ -34,7 +38,7 @@ import jax.numpy as jnp
 import envs_mjx
 from experiments.bench import model_overrides, model_variant, provenance, variant_label
 from experiments.bench.attribute import UPDATE_SCOPES
-from experiments.bench.hlo import matmul_flops
+from experiments.bench.hlo import kernel_bytes, matmul_flops
 from seqwm_jax import agent
 from seqwm_jax.config import preset
 from seqwm_jax.types import Batch
@@ -60,8 +64,9 @@ def update_cost(cfg, spec: EnvSpec) -> dict:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     input_width = spec.action_size + cfg.model.latent_dim + wm.msg_size
-    walked = matmul_flops(compiled.as_text(), by_width={"unaligned": input_width},
-                          by_scope=UPDATE_SCOPES)
+    hlo = compiled.as_text()
+    walked = matmul_flops(hlo, by_width={"unaligned": input_width}, by_scope=UPDATE_SCOPES)
+    moved = kernel_bytes(hlo, UPDATE_SCOPES)
     n = spec.num_agents
     broadcast = walked["total"] - walked["total_cheapest_branches"]  # n broadcasts' worth
     return {"n_step": ucfg.n_step, "td_lambda": ucfg.td_lambda,
@@ -72,6 +77,9 @@ def update_cost(cfg, spec: EnvSpec) -> dict:
             "gflop_by_phase": {k.removeprefix("scope/"): v / 1e9 for k, v in walked.items()
                                if k.startswith("scope/")},
             "input_width": input_width,
+            "kernel_gbytes": moved["total"] / 1e9,
+            "kernel_gbytes_by_phase": {k.removeprefix("scope/"): v / 1e9
+                                       for k, v in moved.items() if k.startswith("scope/")},
             "xla_gflop_loop_bodies_once": cost.get("flops", float("nan")) / 1e9,
             "xla_gbytes_accessed_loop_bodies_once": cost.get("bytes accessed",
                                                              float("nan")) / 1e9,
@@ -102,7 +110,8 @@ def main() -> None:
               f"policy times {r['policy_times']:>3}  {r['gflop']:8.1f} GFLOP, "
               f"{r['unaligned_gflop']:6.1f} "
               f"of them {r['input_width']} wide  (XLA's cost analysis, loop bodies once: "
-              f"{r['xla_gflop_loop_bodies_once']:.1f}; compiled in {r['compile_s']:.0f} s)\n"
+              f"{r['xla_gflop_loop_bodies_once']:.1f}; compiled in {r['compile_s']:.0f} s); "
+              f"kernels move {r['kernel_gbytes']:.1f} GB\n"
               f"    by phase: " + ", ".join(f"{k} {v:.1f}" for k, v in
                                            r["gflop_by_phase"].items()), flush=True)
     if args.out:
