@@ -20,6 +20,9 @@ around it; fusions are entered, and of a ``conditional`` only the costliest bran
 - :func:`loop_census` and :func:`kernel_kind`: per ``while`` loop of a GPU program, its trip
   count and what one trip launches (GEMMs, Triton fusions, reductions,
   elementwise fusions, copies), the anatomy of an MPPI iteration in docs/PERFORMANCE.md.
+- :func:`kernel_bytes`: the device-memory bytes one call's kernels read and write, by kernel
+  kind and scope; over the measured copy bandwidth, the bytes term of the call's time
+  (docs/PERFORMANCE.md, "Bytes").
 
     compiled = jax.jit(f).lower(*args).compile()
     matmul_flops(compiled.as_text(), by_width={"1547 wide": 1547})
@@ -358,6 +361,8 @@ def kernel_bytes(hlo_text: str, scopes: Sequence[str] = ()) -> dict[str, int]:
             moved = _fusion_traffic(comps[callee], roots[callee], reads, written)
         elif " dynamic-slice(" in line:
             moved = 2 * written
+        elif " copy-start(" in line:  # (destination, source, context): one copy
+            moved = 2 * sum(reads)
         elif " dynamic-update-slice(" in line:
             moved = 2 * _type_bytes(types.get(_operands(line)[1], ""))
         else:
