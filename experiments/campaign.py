@@ -93,6 +93,9 @@ JOBS = {
     # a third of a call: the GPU learning check of this code's defaults, and a trained team
     # for --rollout and --sweep in the same call (a machine is not kept between calls).
     "gate_1seed": Job("gate", 81_920, num_seeds=1),
+    # bf16 activations between the layers (WorldModelConfig.activation_dtype; thirty-ninth
+    # session): whether the learning curve holds where the byte count says the update gains.
+    "gate_bf16": Job("gate", 1_000_000, options=("--model.activation-dtype", "bfloat16")),
     # Gate-5 with half of its 128 envs seeding one episode (300 steps) each with the scripted
     # queue: on the smoke preset 4 such successes made 3 robots learn, not 4 or 5 (13th session).
     "gate5_scriptseed": Job("gate5", 1_000_000, num_seeds=1,
