@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import hashlib
 import os
 import statistics
@@ -120,10 +121,12 @@ def measured_bandwidth(num_floats: int) -> float:
     return 2 * 4 * num_floats / (ms * 1e-3)
 
 
+@functools.cache
 def copy_bandwidth() -> float:
     """:func:`measured_bandwidth` at the size the benchmarks use: 1 GiB on an accelerator,
     where smaller copies do not reach the ceiling (H100: 0.77, 1.76 and 2.50 TB/s at 64 MiB,
-    256 MiB and 1 GiB), 16 MiB on a CPU."""
+    256 MiB and 1 GiB), 16 MiB on a CPU. Measured once per process (every trainer variant's
+    bytes share it)."""
     import jax
 
     return measured_bandwidth(2**22 if jax.default_backend() == "cpu" else 2**28)

@@ -315,11 +315,12 @@ def _fusion_traffic(body: list[str], root: str, operand_bytes: list[int],
     ``dynamic-update-slice`` root (its update is written, the buffer it updates is neither
     read nor written in full)."""
     lines = {_name(x): x for x in body}
+    operands = {name: _operands(x) for name, x in lines.items()}  # parsed once per fusion
     params = {int(re.search(r" parameter\((\d+)\)", x).group(1)): _name(x)
               for x in body if " parameter(" in x}
     buffer = None
     if " dynamic-update-slice(" in lines[root]:
-        target, update = _operands(lines[root])[:2]
+        target, update = operands[root][:2]
         output_bytes = _type_bytes(_output_type(lines[update]))
         buffer = target
     total = output_bytes
@@ -327,10 +328,10 @@ def _fusion_traffic(body: list[str], root: str, operand_bytes: list[int],
         name = params.get(index)
         if name is None or name == buffer:
             continue
-        users = [x for x in body if name in _operands(x)]
-        if users and all(any(s in x for s in _SLICING) and _operands(x)[0] == name
-                         for x in users):
-            total += sum(_type_bytes(_output_type(x)) for x in users)
+        users = [user for user, ops in operands.items() if name in ops]
+        if users and all(any(s in lines[u] for s in _SLICING) and operands[u][0] == name
+                         for u in users):
+            total += sum(_type_bytes(_output_type(lines[u])) for u in users)
         else:
             total += full
     return total
