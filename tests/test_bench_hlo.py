@@ -222,3 +222,44 @@ def test_kernel_bytes_of_in_place_updates_and_library_calls():
     update = 1024 * 4 + 1024 * 4 + 4        # the row read, the row written, the index
     gemm = 64 * 1024 * 4 * 2 + 1024 * 1024 * 4  # operands and result, not the workspace
     assert moved == {"total": update + gemm, "kind/elementwise": update, "kind/gemm": gemm}
+
+
+# A loop fusion that gathers two rows of an elementwise op over a large vector (only those
+# rows are computed, so read), and one that reduces inside (each thread reads a whole row).
+_LOOP_GATHER = """%fused_take (big: f32[4096,256], idx: s32[2,1]) -> f32[2,256] {
+  %big = f32[4096,256]{1,0} parameter(0)
+  %idx = s32[2,1]{1,0} parameter(1)
+  %scale = f32[] constant(0.9)
+  %scales = f32[4096,256]{1,0} broadcast(%scale), dimensions={}
+  %scaled = f32[4096,256]{1,0} multiply(%big, %scales)
+  ROOT %rows = f32[2,256]{1,0} gather(%scaled, %idx), offset_dims={1}, \
+collapsed_slice_dims={0}, start_index_map={0}, index_vector_dim=1, slice_sizes={1,256}
+}
+
+%add (a: f32[], b: f32[]) -> f32[] {
+  %a = f32[] parameter(0)
+  %b = f32[] parameter(1)
+  ROOT %s = f32[] add(%a, %b)
+}
+
+%fused_rowsum (big: f32[4096,256]) -> f32[4096] {
+  %big = f32[4096,256]{1,0} parameter(0)
+  %zero = f32[] constant(0)
+  ROOT %sums = f32[4096]{0} reduce(%big, %zero), dimensions={1}, to_apply=%add
+}
+
+ENTRY %main (x: f32[4096,256], i: s32[2,1]) -> (f32[2,256], f32[4096]) {
+  %x = f32[4096,256]{1,0} parameter(0)
+  %i = s32[2,1]{1,0} parameter(1)
+  %t = f32[2,256]{1,0} fusion(%x, %i), kind=kLoop, calls=%fused_take
+  %r = f32[4096]{0} fusion(%x), kind=kLoop, calls=%fused_rowsum
+  ROOT %out = (f32[2,256]{1,0}, f32[4096]{0}) tuple(%t, %r)
+}
+"""
+
+
+def test_kernel_bytes_of_loop_fusions_read_what_their_threads_compute():
+    moved = kernel_bytes(_LOOP_GATHER)
+    take = 2 * 256 * 4 + 2 * 256 * 4 + 2 * 4   # two rows read and written, two indices
+    rowsum = 4096 * 256 * 4 + 4096 * 4         # the reduction reads all of x
+    assert moved == {"total": take + rowsum, "kind/elementwise": take + rowsum}

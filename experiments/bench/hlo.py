@@ -269,6 +269,8 @@ def loop_census(hlo_text: str) -> list[dict]:
 _TYPED = re.compile(r"(\w+)\[([\d,]*)\]")
 _OPERANDS = re.compile(r"%([\w.\-]+)")
 _SLICING = (" dynamic-slice(", " slice(", " gather(")
+_MANY_TO_ONE = (" reduce(", " reduce-window(", " dot(", " convolution(", " sort(",
+                " scatter(")
 
 
 def _type_bytes(type_text: str) -> int:
@@ -308,21 +310,35 @@ def _roots(hlo_text: str) -> dict[str, str]:
     return roots
 
 
-def _fusion_traffic(body: list[str], root: str, operand_bytes: list[int],
-                    output_bytes: int) -> int:
+def _elements(type_text: str) -> int:
+    """Elements of the largest array in an HLO type (one array, or a tuple's largest)."""
+    return max((math.prod(_dims(dims)) for _, dims in _TYPED.findall(type_text)), default=0)
+
+
+def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
+                    output_type: str, loop: bool) -> int:
     """The bytes one fusion reads and writes: each operand in full, except one that the
-    fused computation only slices (only the slices are read), and an in-place
+    fused computation only slices (only the slices are read), an in-place
     ``dynamic-update-slice`` root (its update is written, the buffer it updates is neither
-    read nor written in full)."""
+    read nor written in full), and, in a ``kLoop`` fusion that neither reduces nor
+    contracts (one thread per output element), an operand larger than the output: each
+    output element reads at most one of its elements (a gather of two Q heads from an
+    elementwise Adam step over the whole flat parameter vector computes, and reads, only
+    the two heads)."""
+    operand_bytes = [_type_bytes(t) for t in operand_types]
+    output_bytes = _type_bytes(output_type)
     lines = {_name(x): x for x in body}
     operands = {name: _operands(x) for name, x in lines.items()}  # parsed once per fusion
     params = {int(re.search(r" parameter\((\d+)\)", x).group(1)): _name(x)
               for x in body if " parameter(" in x}
-    buffer = None
+    # One thread per output element that reads one element of each operand, unless the
+    # body reduces or contracts (a small reduction can be emitted inside a loop fusion).
+    elementwise = loop and not any(op in x for x in body for op in _MANY_TO_ONE)
+    buffer, threads = None, _elements(output_type)
     if " dynamic-update-slice(" in lines[root]:
         target, update = operands[root][:2]
         output_bytes = _type_bytes(_output_type(lines[update]))
-        buffer = target
+        buffer, threads = target, _elements(_output_type(lines[update]))
     total = output_bytes
     for index, full in enumerate(operand_bytes):
         name = params.get(index)
@@ -331,9 +347,11 @@ def _fusion_traffic(body: list[str], root: str, operand_bytes: list[int],
         users = [user for user, ops in operands.items() if name in ops]
         if users and all(any(s in lines[u] for s in _SLICING) and operands[u][0] == name
                          for u in users):
-            total += sum(_type_bytes(_output_type(lines[u])) for u in users)
-        else:
-            total += full
+            full = sum(_type_bytes(_output_type(lines[u])) for u in users)
+        elements = _elements(operand_types[index])
+        if elementwise and elements:
+            full = min(full, threads * (operand_bytes[index] // elements))
+        total += full
     return total
 
 
@@ -353,13 +371,15 @@ def kernel_bytes(hlo_text: str, scopes: Sequence[str] = ()) -> dict[str, int]:
     def visit(line: str, shapes: dict, trips: int, total: collections.Counter) -> None:
         if _FREE.search(line):
             return
-        reads = [_type_bytes(types.get(op, "")) for op in _operands(line)]
+        operand_types = [types.get(op, "") for op in _operands(line)]
+        reads = [_type_bytes(t) for t in operand_types]
         written = _type_bytes(_output_type(line))
         if 'custom_call_target="__cublas' in line:   # (result, workspace): the result only
             written = _type_bytes(_TYPED.search(_output_type(line)).group(0))
         if " fusion(" in line:
             callee = re.search(r"calls=%?([\w.\-]+)", line).group(1)
-            moved = _fusion_traffic(comps[callee], roots[callee], reads, written)
+            moved = _fusion_traffic(comps[callee], roots[callee], operand_types,
+                                    _output_type(line), "kind=kLoop" in line)
         elif " dynamic-slice(" in line:
             moved = 2 * written
         elif " copy-start(" in line:  # (destination, source, context): one copy
