@@ -198,18 +198,26 @@ def action_agreement(size: str, teams: int, precisions: list[str], args) -> dict
 
 
 def model_agreement(size: str, teams: int, models: list[ModelVariant], args) -> dict:
-    """Max |a_variant - a_first| over ``teams`` teams' planned actions, per ``--models``
-    variant: padding and the LayerNorm form compute the same function from the same initial
-    values, so only float rounding may separate them."""
+    """How far each ``--models`` variant moves ``teams`` teams' planned actions from the
+    first variant's, same parameters, states, observations and keys: the max and mean
+    |a_variant - a_first|, beside the first variant's own mean spread between two different
+    keys. Padding and the LayerNorm form compute the same function from the same initial
+    values, so only float rounding may separate them (max ~1e-5); bf16 activations round
+    more, and MPPI's elite choice can turn that into a different plan, so their mean is
+    read against the resampling spread."""
     _, pcfg = SIZES[size]
     keys = jax.random.split(jax.random.key(7), teams)
-    acts = {}
+    acts, resampled = {}, None
     for model in models:
         _, params, obs, state, step = _setup(size, 2, teams, pcfg, args, model)
         acts[variant_label(model)] = step(params, state, obs, keys)[0]
+        if resampled is None:
+            resampled = step(params, state, obs, jax.random.split(jax.random.key(8), teams))[0]
     first = acts[variant_label(models[0])]
-    return {"teams": teams, "max_diff": {label: float(jnp.max(jnp.abs(a - first)))
-                                         for label, a in acts.items()}}
+    diffs = {label: jnp.abs(a - first) for label, a in acts.items()}
+    return {"teams": teams, "resample_noise": float(jnp.mean(jnp.abs(resampled - first))),
+            "max_diff": {label: float(jnp.max(d)) for label, d in diffs.items()},
+            "mean_diff": {label: float(jnp.mean(d)) for label, d in diffs.items()}}
 
 
 RELAYOUT_FLOOR = 65_536
