@@ -225,7 +225,8 @@ def test_kernel_bytes_of_in_place_updates_and_library_calls():
 
 
 # A loop fusion that gathers two rows of an elementwise op over a large vector (only those
-# rows are computed, so read), and one that reduces inside (each thread reads a whole row).
+# rows are computed, so read), one that reduces inside (each thread reads a whole row), and
+# a reduction of one bias sliced out of one agent's row of a stacked parameter vector.
 _LOOP_GATHER = """%fused_take (big: f32[4096,256], idx: s32[2,1]) -> f32[2,256] {
   %big = f32[4096,256]{1,0} parameter(0)
   %idx = s32[2,1]{1,0} parameter(1)
@@ -248,12 +249,27 @@ collapsed_slice_dims={0}, start_index_map={0}, index_vector_dim=1, slice_sizes={
   ROOT %sums = f32[4096]{0} reduce(%big, %zero), dimensions={1}, to_apply=%add
 }
 
-ENTRY %main (x: f32[4096,256], i: s32[2,1]) -> (f32[2,256], f32[4096]) {
+%fused_bias_sum (stack: f32[2,65536], k: s32[]) -> f32[] {
+  %stack = f32[2,65536]{1,0} parameter(0)
+  %k = s32[] parameter(1)
+  %zero = s32[] constant(0)
+  %agent = f32[1,65536]{1,0} dynamic-slice(%stack, %k, %zero), dynamic_slice_sizes={1,65536}
+  %flat = f32[65536]{0} bitcast(%agent)
+  %bias = f32[101]{0} slice(%flat), slice={[0:101]}
+  %init = f32[] constant(0)
+  ROOT %sum = f32[] reduce(%bias, %init), dimensions={0}, to_apply=%add
+}
+
+ENTRY %main (x: f32[4096,256], i: s32[2,1], p: f32[2,65536], k: s32[]) -> (f32[2,256], \
+f32[4096], f32[]) {
   %x = f32[4096,256]{1,0} parameter(0)
   %i = s32[2,1]{1,0} parameter(1)
+  %p = f32[2,65536]{1,0} parameter(2)
+  %k = s32[] parameter(3)
   %t = f32[2,256]{1,0} fusion(%x, %i), kind=kLoop, calls=%fused_take
   %r = f32[4096]{0} fusion(%x), kind=kLoop, calls=%fused_rowsum
-  ROOT %out = (f32[2,256]{1,0}, f32[4096]{0}) tuple(%t, %r)
+  %b = f32[] fusion(%p, %k), kind=kInput, calls=%fused_bias_sum
+  ROOT %out = (f32[2,256]{1,0}, f32[4096]{0}, f32[]) tuple(%t, %r, %b)
 }
 """
 
@@ -262,4 +278,6 @@ def test_kernel_bytes_of_loop_fusions_read_what_their_threads_compute():
     moved = kernel_bytes(_LOOP_GATHER)
     take = 2 * 256 * 4 + 2 * 256 * 4 + 2 * 4   # two rows read and written, two indices
     rowsum = 4096 * 256 * 4 + 4096 * 4         # the reduction reads all of x
-    assert moved == {"total": take + rowsum, "kind/elementwise": take + rowsum}
+    bias = 101 * 4 + 4 + 4  # one agent's bias, down the chain of slices; the index; the sum
+    assert moved == {"total": take + rowsum + bias, "kind/elementwise": take + rowsum,
+                     "kind/reduce": bias}

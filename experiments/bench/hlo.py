@@ -269,6 +269,7 @@ def loop_census(hlo_text: str) -> list[dict]:
 _TYPED = re.compile(r"(\w+)\[([\d,]*)\]")
 _OPERANDS = re.compile(r"%([\w.\-]+)")
 _SLICING = (" dynamic-slice(", " slice(", " gather(")
+_VIEWS = (" bitcast(", " reshape(")
 _MANY_TO_ONE = (" reduce(", " reduce-window(", " dot(", " convolution(", " sort(",
                 " scatter(")
 
@@ -318,7 +319,8 @@ def _elements(type_text: str) -> int:
 def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
                     output_type: str, loop: bool) -> int:
     """The bytes one fusion reads and writes: each operand in full, except one that the
-    fused computation only slices (only the slices are read), an in-place
+    fused computation only views and slices (only the slices are read, followed down
+    chains: a dynamic-slice of one agent's flat vector, then the slice of one bias), an in-place
     ``dynamic-update-slice`` root (its update is written, the buffer it updates is neither
     read nor written in full), and, in a ``kLoop`` fusion that neither reduces nor
     contracts (one thread per output element), an operand larger than the output: each
@@ -334,6 +336,22 @@ def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
     # One thread per output element that reads one element of each operand, unless the
     # body reduces or contracts (a small reduction can be emitted inside a loop fusion).
     elementwise = loop and not any(op in x for x in body for op in _MANY_TO_ONE)
+    users = collections.defaultdict(list)
+    for user, ops in operands.items():
+        for op in set(ops):
+            users[op].append(user)
+
+    def touched(name: str) -> int:
+        """The bytes of ``name`` its users read: all of it, unless every user is a view or
+        a slice of it (followed down chains such as dynamic-slice, bitcast, slice)."""
+        size = _type_bytes(_output_type(lines[name]))
+        if name == root or not users[name]:
+            return size
+        if not all(operands[u][0] == name and any(op in lines[u] for op in _VIEWS + _SLICING)
+                   for u in users[name]):
+            return size
+        return min(size, sum(touched(u) for u in users[name]))
+
     buffer, threads = None, _elements(output_type)
     if " dynamic-update-slice(" in lines[root]:
         target, update = operands[root][:2]
@@ -344,10 +362,7 @@ def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
         name = params.get(index)
         if name is None or name == buffer:
             continue
-        users = [user for user, ops in operands.items() if name in ops]
-        if users and all(any(s in lines[u] for s in _SLICING) and operands[u][0] == name
-                         for u in users):
-            full = sum(_type_bytes(_output_type(lines[u])) for u in users)
+        full = min(full, touched(name))
         elements = _elements(operand_types[index])
         if elementwise and elements:
             full = min(full, threads * (operand_bytes[index] // elements))
