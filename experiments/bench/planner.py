@@ -36,8 +36,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gzip
 import json
 import os
+import re
 import time
 from functools import partial
 
@@ -237,6 +239,17 @@ def _optimised_hlo(step, teams: int, wm: WorldModel, pcfg: PlannerConfig, params
     return lowered.compile().as_text()
 
 
+def _save_hlo(hlo: str, out: str, label: str) -> None:
+    """Writes a row's optimised HLO as ``<out>_hlo/<k>_<label>.hlo.txt.gz`` (k numbers the
+    rows in order, so rows that differ only in options the label omits stay apart)."""
+    directory = os.path.splitext(out)[0] + "_hlo"
+    os.makedirs(directory, exist_ok=True)
+    safe = re.sub(r"[^\w.-]+", "_", label)
+    name = f"{len(os.listdir(directory)):02d}_{safe}.hlo.txt.gz"
+    with gzip.open(os.path.join(directory, name), "wt") as f:
+        f.write(hlo)
+
+
 def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
                model: ModelVariant) -> dict:
     _, pcfg = SIZES[size]
@@ -266,6 +279,9 @@ def _bench_one(size: str, n: int, teams: int, pcfg_over: dict, args,
     if hlo is not None:
         profile["relayouts"] = relayouts(hlo, RELAYOUT_FLOOR)
         profile["kernel_bytes"] = kernel_bytes(hlo, PLANNER_SCOPES)
+        if args.profile is None:  # gzipped beside --out, to be recounted later
+            _save_hlo(hlo, args.out, f"{size}_n{n}_teams{teams}_{pcfg.mode}_"
+                                     f"{variant_label(model)}")
     # Single-team rows by default, where launches dominate; batched ones on request.
     if args.profile is not None and (teams == 0 or args.profile_batched):
         directory = os.path.join(args.profile,
@@ -346,9 +362,10 @@ def _parser(on_cpu: bool) -> argparse.ArgumentParser:
                              "sections use the first")
     parser.add_argument("--out", default="experiments/results/bench_planner.json")
     parser.add_argument("--dump-hlo", action="store_true",
-                        help="every row records its copies and transposes (relayouts, from "
-                             "its optimised HLO); with --profile each traced row's HLO "
-                             "(plan.hlo.txt) is also written beside its trace")
+                        help="every row records its copies and transposes (relayouts) and "
+                             "its kernels' bytes, from its optimised HLO; with --profile each "
+                             "traced row's HLO (plan.hlo.txt) is written beside its trace, "
+                             "else every row's gzipped beside --out (<out>_hlo/)")
     parser.add_argument("--profile", metavar="DIR",
                         help="also trace each single-team row's planner calls into DIR and add "
                              "their kernel statistics (experiments.bench.trace) to the row")

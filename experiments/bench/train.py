@@ -19,6 +19,7 @@ function: their losses must agree to rounding).
     python -m experiments.bench.train --preset smoke        # CPU check
     python -m experiments.bench.train --preset default --profile /tmp/trace   # + kernel profile
     python -m experiments.bench.train --preset default --profile $OUT/ttrace --dump-hlo
+    python -m experiments.bench.train --preset default --dump-hlo --out $OUT/train.json
     python -m experiments.bench.attribute $OUT/ttrace/pretrain $OUT/ttrace/train --calls 3
 
 ``--profile DIR`` also traces ``--repeats`` pretraining and training iterations of the first
@@ -29,6 +30,7 @@ span per iteration and per update, the costliest kernels) to its row.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import statistics
@@ -76,16 +78,18 @@ def _profile(trainer: Trainer, ts, phase: int, repeats: int, directory: str):
     return ts, summary
 
 
-def _dump_hlo(trainer: Trainer, ts, directory: str) -> dict:
-    """Writes the training iteration's optimised HLO (``iteration.hlo.txt``; the timed calls
-    compiled it, so this is a cache hit), for ``experiments.bench.attribute`` to name the phase
-    of each traced kernel; returns the bytes its kernels move
+def _dump_hlo(trainer: Trainer, ts, directory: str, compress: bool = False) -> dict:
+    """Writes the training iteration's optimised HLO (``iteration.hlo.txt``, gzipped as
+    ``iteration.hlo.txt.gz`` with ``compress``; the timed calls compiled it, so this is a cache
+    hit), for ``experiments.bench.attribute`` to name the phase of each traced kernel (or its
+    bytes to be recounted later); returns the bytes its kernels move
     (``experiments.bench.hlo.kernel_bytes``): per iteration of the training phase by phase,
     and per update (what runs inside ``agent.update``, its optimiser steps and per-agent
     parameter slices included, over the iteration's updates)."""
     hlo = trainer.iteration.lower(ts, jnp.int32(TRAIN)).compile().as_text()
     os.makedirs(directory, exist_ok=True)
-    with open(os.path.join(directory, "iteration.hlo.txt"), "w") as f:
+    path = os.path.join(directory, "iteration.hlo.txt" + (".gz" if compress else ""))
+    with (gzip.open if compress else open)(path, "wt") as f:
         f.write(hlo)
     update = kernel_bytes(hlo, ("_update",))["scope/_update"] / trainer.num_updates
     bandwidth = copy_bandwidth()
@@ -95,7 +99,7 @@ def _dump_hlo(trainer: Trainer, ts, directory: str) -> dict:
 
 
 def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
-                  hlo_dir: str | None = None) -> dict:
+                  hlo_dir: str | None = None, compress_hlo: bool = False) -> dict:
     """One variant's rates; with ``profile_dir`` its traced iterations, with ``hlo_dir`` its
     optimised HLO and the bytes its kernels move (and, traced too, each kernel's phase)."""
     tc = cfg.train
@@ -116,7 +120,7 @@ def bench_variant(cfg, repeats: int, profile_dir: str | None = None,
             ts, profile[name] = _profile(trainer, ts, phase, repeats,
                                          os.path.join(profile_dir, name))
     if hlo_dir is not None:  # one program serves both phases (the phase is an argument)
-        profile["kernel_bytes"] = _dump_hlo(trainer, ts, hlo_dir)
+        profile["kernel_bytes"] = _dump_hlo(trainer, ts, hlo_dir, compress_hlo)
         for name in ("pretrain", "train") if profile_dir is not None else ():
             found = attribute_dir(os.path.join(profile_dir, name), repeats)  # traces are large
             profile[name]["phases"] = found["kernels"]
@@ -152,9 +156,10 @@ def main() -> None:
     parser.add_argument("--profile", metavar="DIR",
                         help="trace the first variant's iterations into DIR and summarise them")
     parser.add_argument("--dump-hlo", action="store_true",
-                        help="with --profile: also write the iteration's optimised HLO beside "
-                             "each trace (iteration.hlo.txt), and record every variant's "
-                             "kernel bytes (the later variants' HLO in DIR/variant<k>)")
+                        help="record every variant's kernel bytes and write its iteration's "
+                             "optimised HLO: with --profile beside each trace "
+                             "(DIR/iteration.hlo.txt, the later variants' in DIR/variant<k>), "
+                             "else gzipped beside --out (<out>_hlo/variant<k>/)")
     args = parser.parse_args()
     base = preset(args.preset, task=args.task)
     result = {**provenance(), "task": args.task,
@@ -173,7 +178,10 @@ def main() -> None:
         hlo_dir = None
         if args.dump_hlo and args.profile:
             hlo_dir = args.profile if first else os.path.join(args.profile, f"variant{k}")
-        r = {**bench_variant(cfg, args.repeats, args.profile if first else None, hlo_dir),
+        elif args.dump_hlo:  # small enough to come back from a lent machine's $OUT
+            hlo_dir = os.path.join(os.path.splitext(args.out)[0] + "_hlo", f"variant{k}")
+        r = {**bench_variant(cfg, args.repeats, args.profile if first else None, hlo_dir,
+                             compress_hlo=not args.profile),
              "model": variant_label(model),
              "pad": cfg.model.input_pad_multiple, "layer_norm": cfg.model.layer_norm}
         result["variants"].append(r)
