@@ -96,6 +96,11 @@ JOBS = {
     # bf16 activations between the layers (WorldModelConfig.activation_dtype; thirty-ninth
     # session): whether the learning curve holds where the byte count says the update gains.
     "gate_bf16": Job("gate", 1_000_000, options=("--model.activation-dtype", "bfloat16")),
+    # Its arms on the other two quadruped tasks (Gate's held in the fortieth session), against
+    # "pushbox" and "shepherd": what a bf16 default would need first.
+    "pushbox_bf16": Job("pushbox", 3_000_000, options=("--model.activation-dtype", "bfloat16")),
+    "shepherd_bf16": Job("shepherd", 1_000_000,
+                         options=("--model.activation-dtype", "bfloat16")),
     # Gate-5 with half of its 128 envs seeding one episode (300 steps) each with the scripted
     # queue: on the smoke preset 4 such successes made 3 robots learn, not 4 or 5 (13th session).
     "gate5_scriptseed": Job("gate5", 1_000_000, num_seeds=1,
