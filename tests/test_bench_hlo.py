@@ -5,6 +5,7 @@ import jax.numpy as jnp
 
 from experiments.bench.hlo import (
     census,
+    costliest_instructions,
     instruction_scopes,
     kernel_bytes,
     kernel_kind,
@@ -222,6 +223,11 @@ def test_kernel_bytes_of_in_place_updates_and_library_calls():
     update = 1024 * 4 + 1024 * 4 + 4        # the row read, the row written, the index
     gemm = 64 * 1024 * 4 * 2 + 1024 * 1024 * 4  # operands and result, not the workspace
     assert moved == {"total": update + gemm, "kind/elementwise": update, "kind/gemm": gemm}
+    by_instruction = kernel_bytes(_IN_PLACE, by_instruction=True)
+    assert by_instruction["instruction/u"] == update and by_instruction["instruction/g"] == gemm
+    top = costliest_instructions(_IN_PLACE, 1)
+    assert [(r["name"], r["bytes"], r["scope"]) for r in top] == [("g", gemm, "other")]
+    assert top[0]["type"].startswith("(f32[64,1024]")
 
 
 # A loop fusion that gathers two rows of an elementwise op over a large vector (only those

@@ -16,9 +16,12 @@ kernel time per call for each phase, beside the compile-time census of the same 
 
     python -m experiments.bench.attribute ROW_DIR [ROW_DIR ...] [--calls 10]
     python -m experiments.bench.attribute --hlo plan.hlo.txt[.gz]   # HLO only: census, loops
+    python -m experiments.bench.attribute --hlo iteration.hlo.txt.gz --top 30  # + costliest
 
 ``--hlo`` reads a saved optimised HLO without its trace: the census per phase and, per
-``while`` loop, what one trip launches (``experiments.bench.hlo.loop_census``).
+``while`` loop, what one trip launches (``experiments.bench.hlo.loop_census``); ``--top N``
+adds the N instructions whose kernels move the most bytes per call (every loop trip summed),
+with their phase, output type and the ``op_name`` they were traced from.
 """
 
 from __future__ import annotations
@@ -31,7 +34,13 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from experiments.bench.hlo import census, instruction_scopes, kernel_bytes, loop_census
+from experiments.bench.hlo import (
+    census,
+    costliest_instructions,
+    instruction_scopes,
+    kernel_bytes,
+    loop_census,
+)
 
 PLANNER_SCOPES = ("agent_model", "policy_rollouts", "noise", "mppi_iterations", "broadcast")
 UPDATE_SCOPES = ("initial_messages", "td_target", "model_step", "actor_step",
@@ -108,9 +117,9 @@ def attribute_dir(directory: str, calls: int,
 
 
 def print_hlo(path: str, phases: Sequence[str] = PLANNER_SCOPES + UPDATE_SCOPES
-              + TRAINER_SCOPES) -> None:
-    """The census per phase, the bytes its kernels move per call (by phase and kernel kind)
-    and the loops of a saved HLO text (gzipped or not)."""
+              + TRAINER_SCOPES, top: int = 0) -> None:
+    """The census per phase, the bytes its kernels move per call (by phase and kernel kind),
+    the loops of a saved HLO text (gzipped or not) and its ``top`` costliest instructions."""
     with (gzip.open if path.endswith(".gz") else open)(path, "rt") as f:
         hlo = f.read()
     print(census(hlo, phases))
@@ -118,6 +127,9 @@ def print_hlo(path: str, phases: Sequence[str] = PLANNER_SCOPES + UPDATE_SCOPES
     for loop in loop_census(hlo):
         print(f"loop {loop['body']}: {loop['trips']} trips x {loop['per_trip']} launches "
               f"{loop['kinds']}")
+    for row in costliest_instructions(hlo, top, phases):
+        print(f"{row['bytes'] / 1e6:10.1f} MB {row['scope']:>16} {row['name'][:40]:40} "
+              f"{row['type'][:60]:60} {row['op_name'][-60:]}")
 
 
 def main() -> None:
@@ -127,9 +139,13 @@ def main() -> None:
                         help="calls per trace (the planner bench traces 10, the trainer "
                              "bench --repeats)")
     parser.add_argument("--hlo", help="a saved optimised HLO text: census and loops only")
+    parser.add_argument("--top", type=int, default=0,
+                        help="with --hlo, also list the N instructions that move the most bytes")
     args = parser.parse_args()
+    if args.top < 0:
+        parser.error("--top must be >= 0")
     if args.hlo:
-        print_hlo(args.hlo)
+        print_hlo(args.hlo, top=args.top)
     for directory in args.dirs:
         found = attribute_dir(directory, args.calls)
         print(f"\n{os.path.basename(directory.rstrip('/'))}")

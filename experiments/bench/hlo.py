@@ -21,8 +21,9 @@ around it; fusions are entered, and of a ``conditional`` only the costliest bran
   count and what one trip launches (GEMMs, Triton fusions, reductions,
   elementwise fusions, copies), the anatomy of an MPPI iteration in docs/PERFORMANCE.md.
 - :func:`kernel_bytes`: the device-memory bytes one call's kernels read and write, by kernel
-  kind and scope; over the measured copy bandwidth, the bytes term of the call's time
-  (docs/PERFORMANCE.md, "Bytes").
+  kind and scope (or instruction); over the measured copy bandwidth, the bytes term of the
+  call's time (docs/PERFORMANCE.md, "Bytes"); :func:`costliest_instructions`, the
+  instructions that move the most.
 
     compiled = jax.jit(f).lower(*args).compile()
     matmul_flops(compiled.as_text(), by_width={"1547 wide": 1547})
@@ -370,14 +371,17 @@ def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
     return total
 
 
-def kernel_bytes(hlo_text: str, scopes: Sequence[str] = ()) -> dict[str, int]:
+def kernel_bytes(hlo_text: str, scopes: Sequence[str] = (),
+                 by_instruction: bool = False) -> dict[str, int]:
     """The device-memory bytes one call's kernels read and write, every loop trip counted
     (the costliest branch of a conditional): each top-level instruction reads its operands
     and writes its output, a fusion as one kernel (what it computes inside stays on chip),
     sliced operands and in-place updates counted by the part they touch
     (:func:`_fusion_traffic`), a cuBLAS call without its workspace. Not a floor, which reads
     each input once, but the traffic this compiled program asks for: the bytes term of its
-    time. ``{"total", "kind/<kernel_kind>", "scope/<scope>"}`` (scopes as in :func:`census`)."""
+    time. ``{"total", "kind/<kernel_kind>", "scope/<scope>"}`` (scopes as in :func:`census`),
+    and with ``by_instruction`` each top-level instruction's share, ``"instruction/<name>"``
+    (its name in the text; inside a loop, every trip summed)."""
     comps, entry = _computations(hlo_text)
     roots = _roots(hlo_text)
     types = {_name(x): _output_type(x) for lines in comps.values() for x in lines}
@@ -407,7 +411,28 @@ def kernel_bytes(hlo_text: str, scopes: Sequence[str] = ()) -> dict[str, int]:
         total["kind/" + kernel_kind(line)] += trips * moved
         if scopes:
             total["scope/" + scope.get(_name(line), "other")] += trips * moved
+        if by_instruction:
+            total["instruction/" + _name(line)] += trips * moved
 
     counts: collections.Counter = collections.Counter()
     _walk(comps, entry, 1, visit, counts, enter_fusions=False)
     return dict(counts)
+
+
+def costliest_instructions(hlo_text: str, top: int, scopes: Sequence[str] = ()) -> list[dict]:
+    """The ``top`` top-level instructions whose kernels move the most bytes per call
+    (:func:`kernel_bytes`, every loop trip summed), costliest first: ``{"name", "bytes",
+    "scope", "type", "op_name"}``, the scope as in :func:`instruction_scopes`."""
+    moved = kernel_bytes(hlo_text, by_instruction=True)
+    named = sorted(((v, k.removeprefix("instruction/")) for k, v in moved.items()
+                    if k.startswith("instruction/")), reverse=True)[:top]
+    comps = _computations(hlo_text)[0]
+    lines = {_name(x): x for body in comps.values() for x in body}
+    scope = _scopes(comps, scopes) if scopes else {}
+    rows = []
+    for size, name in named:
+        op_name = _OP_NAME.search(lines[name])
+        rows.append({"name": name, "bytes": size, "scope": scope.get(name, "other"),
+                     "type": _output_type(lines[name]),
+                     "op_name": op_name.group(1) if op_name else ""})
+    return rows
