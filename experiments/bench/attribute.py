@@ -138,7 +138,8 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=10,
                         help="calls per trace (the planner bench traces 10, the trainer "
                              "bench --repeats)")
-    parser.add_argument("--hlo", help="a saved optimised HLO text: census and loops only")
+    parser.add_argument("--hlo", help="a saved optimised HLO text, without its trace: the "
+                                      "census, bytes and loops")
     parser.add_argument("--top", type=int, default=0,
                         help="with --hlo, also list the N instructions that move the most bytes")
     args = parser.parse_args()
