@@ -24,8 +24,10 @@ import numpy as np
 from seqwm_jax import math as sm
 from seqwm_jax.networks import (
     NormedLinear,
+    cast,
     concat,
     hidden_names,
+    hidden_weights_in,
     member_dense,
     members,
     pad_features,
@@ -150,7 +152,10 @@ def folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
     the input). At ``h = 0`` ``z_0`` is shared too and folds likewise. Exactly the same
     function as :func:`generic_model`, up to float rounding (tested). With
     ``WorldModelConfig.stack_planner_networks`` the dynamics and reward heads run as one
-    stacked network, and so do the two critic heads (:func:`_stacked_steps`).
+    stacked network, and so do the two critic heads (:func:`_stacked_steps`). With bf16
+    activations the weights the per-sample loops multiply by are cast here, once per agent
+    and control step (``networks.hidden_weights_in``), the same function as casting them in
+    every layer call.
     """
     wm = wm.inference  # planning needs no input gradients: concatenated first layers
     d_z, a_dim, m = wm.cfg.latent_dim, wm.spec.action_size, wm.cfg.input_pad_multiple
@@ -164,10 +169,11 @@ def folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
 
     act_path, act = _first_dense(p["actor"])
     ctx["actor"] = e @ act["kernel"][d_z: d_z + e.shape[-1]] + act["bias"]  # (H+1, mlp)
-    act_z = _kernel_rows(act["kernel"], 0, d_z, m)
+    act_z = cast(_kernel_rows(act["kernel"], 0, d_z, m), wm.activation_dtype)
+    actor = hidden_weights_in(wm.activation_dtype, p["actor"])
 
     def pi(c, z, k):
-        pa = {**p, "actor": _replace_first_dense(p["actor"], act_path, act_z, c["actor"])}
+        pa = {**p, "actor": _replace_first_dense(actor, act_path, act_z, c["actor"])}
         a, info = wm.pi(pa, z, _EMPTY, k)
         return a, info["mean"]
 
@@ -179,6 +185,7 @@ def folded_model(wm: WorldModel, p: Params, obs: jax.Array, e: jax.Array,
         q_logits = _stacked_critic(wm, critic, crit)
     else:
         critic = _replace_first_dense(critic, crit.path, crit.rows_za, crit.bias[0])
+        critic = hidden_weights_in(wm.activation_dtype, critic)  # per team: cast once
         two_heads = wm._critic_pair  # noqa: SLF001 - the critic's Ensemble with 2 members
 
         def q_logits(z, a):
@@ -192,16 +199,19 @@ def _separate_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLa
                     pessimism: float) -> tuple[dict, Any, Any]:
     """``(ctx, first_step, step)`` through the dynamics and reward networks one by one
     (``WorldModel.next`` and ``WorldModel.reward_heads`` with the folded first layers)."""
+    dtype = wm.activation_dtype
+    cast_p = {name: hidden_weights_in(dtype, p[name]) for name in ("dynamics", "reward")}
 
     def with_first(name, folded, rows, bias):
-        return {**p, name: _replace_first_dense(p[name], folded.path, rows, bias)}
+        return {**p, name: _replace_first_dense(cast_p[name], folded.path, rows, bias)}
 
     def run(rows, b_dyn, b_rew, z, a):
         z_next = wm.next(with_first("dynamics", dyn, rows[0], b_dyn), z, a, _EMPTY)
         heads = wm.reward_heads(with_first("reward", rew, rows[1], b_rew), z, a, _EMPTY)
         return z_next, wm.score_reward_heads(heads, pessimism)
 
-    za, a_only = (dyn.rows_za, rew.rows_za), (dyn.rows_a, rew.rows_a)
+    za = (cast(dyn.rows_za, dtype), cast(rew.rows_za, dtype))
+    a_only = (cast(dyn.rows_a, dtype), cast(rew.rows_a, dtype))
     return ({"dynamics": dyn.bias, "reward": rew.bias},
             lambda a: run(a_only, dyn.bias0, rew.bias0, _EMPTY, a),
             lambda c, z, a: run(za, c["dynamics"], c["reward"], z, a))
@@ -214,13 +224,14 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     hidden layer for all of them. The same function as :func:`_separate_steps`; the stacked
     first kernels and biases are built once per agent and control step, outside the loops."""
     one_head = wm.cfg.num_reward_heads == 1
-    multiple, norm = wm.cfg.input_pad_multiple, wm.cfg.layer_norm
+    multiple, norm, dtype = wm.cfg.input_pad_multiple, wm.cfg.layer_norm, wm.activation_dtype
 
     def stack(d, r, axis):  # the dynamics' leaf and the reward heads' on a member axis
         r = jnp.expand_dims(r, axis) if one_head else r
         return jnp.concatenate([jnp.expand_dims(d, axis), r], axis=axis)
 
-    dyn_tree, rew_tree = members(p["dynamics"]), members(p["reward"])
+    dyn_params = hidden_weights_in(dtype, p["dynamics"])   # cast once, outside the loops
+    dyn_tree, rew_tree = members(dyn_params), members(hidden_weights_in(dtype, p["reward"]))
     names = hidden_names(rew_tree)
 
     def members_of(name, part=None):  # one layer (or its part) of every member, stacked
@@ -232,15 +243,14 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     layers = [{"LayerNorm_0": members_of(names[0], "LayerNorm_0")},
               *(members_of(n) for n in names[1:])]
     out = NormedLinear(wm.cfg.latent_dim, "simnorm", simnorm_dim=wm.cfg.simnorm_dim, norm=norm,
-                       dtype=wm.activation_dtype)
-    out_params = p["dynamics"][f"NormedLinear_{len(names)}"]
-    kernel_za = side_by_side(stack(dyn.rows_za, rew.rows_za, 0))
-    kernel_a = side_by_side(stack(dyn.rows_a, rew.rows_a, 0))
-    bias0 = stack(dyn.bias0, rew.bias0, 0)                        # (M, w), outside the loops
+                       dtype=dtype)
+    out_params = dyn_params[f"NormedLinear_{len(names)}"]
+    kernel_za = cast(side_by_side(stack(dyn.rows_za, rew.rows_za, 0)), dtype)
+    kernel_a = cast(side_by_side(stack(dyn.rows_a, rew.rows_a, 0)), dtype)
+    bias0 = cast(stack(dyn.bias0, rew.bias0, 0), dtype)           # (M, w), outside the loops
 
     def run(kernel, bias, x):
-        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm,
-                           wm.activation_dtype)
+        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm, dtype)
         z_next = out.apply({"params": out_params}, h[0])
         heads = member_dense(rew_tree["Dense_0"], h[1:])          # (R, N, bins)
         return z_next, wm.score_reward_heads(heads, pessimism)
@@ -253,14 +263,16 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
 def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
     """The two drawn critic heads as one stacked network: ``(z, a) -> logits (2, N, bins)``,
     the same function as their Ensemble with the folded first layer."""
-    tree = members(critic)
+    # The drawn heads' weights are per team: cast once here, not in every MPPI iteration.
+    dtype = wm.activation_dtype
+    tree = hidden_weights_in(dtype, members(critic))
     layers = [tree[n] for n in hidden_names(tree)]
-    kernel, multiple = side_by_side(crit.rows_za), wm.cfg.input_pad_multiple
+    kernel, multiple = cast(side_by_side(crit.rows_za), dtype), wm.cfg.input_pad_multiple
+    bias = cast(crit.bias[0], dtype)
 
     def q_logits(z, a):
         x = pad_features(concat(z, a), multiple)
-        h = stacked_hidden(layers, kernel, crit.bias[0], x, wm.cfg.layer_norm,
-                           wm.activation_dtype)
+        h = stacked_hidden(layers, kernel, bias, x, wm.cfg.layer_norm, dtype)
         return member_dense(tree["Dense_0"], h)
 
     return q_logits

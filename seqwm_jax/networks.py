@@ -42,6 +42,26 @@ def cast(x: jax.Array, dtype: Any) -> jax.Array:
     return x if dtype is None else x.astype(dtype)
 
 
+def hidden_weights_in(dtype: Any, tree: dict) -> dict:
+    """``tree`` with every ``NormedLinear``'s ``Dense_0`` kernel and bias in ``dtype`` (``tree``
+    itself when None), other leaves (LayerNorms, plain output ``Dense`` layers) as they are.
+
+    The same function: a NormedLinear's Dense casts them to its ``dtype`` anyway. Done once by
+    a caller that runs the layers inside a loop, the loop carries the cast weights instead of
+    converting them every trip: XLA left those converts inside the MPPI loop, and for the drawn
+    critic heads, whose weights are per team, they moved 78 of the 809 GB of a 1,024-team
+    planning step with bf16 activations (H200 HLO, docs/PERFORMANCE.md)."""
+    if dtype is None:
+        return tree
+
+    def leaf(path, x):
+        names = [getattr(k, "key", None) for k in path]
+        hidden = any(isinstance(n, str) and n.startswith("NormedLinear_") for n in names)
+        return x.astype(dtype) if hidden and "Dense_0" in names else x
+
+    return jax.tree_util.tree_map_with_path(leaf, tree)
+
+
 def zero_padded_init(init: Callable, pad: int) -> Callable:
     """A kernel initialiser: ``init`` on the first ``in - pad`` rows of an ``(in, out)`` kernel
     (the values it would draw without padding), zeros on the last ``pad`` rows. The padded

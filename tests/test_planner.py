@@ -358,6 +358,53 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
         assert float(jnp.min(plain - fast[0])) > 1e-3
 
 
+def _weights_cast_in_loops(closed_jaxpr) -> list[tuple[int, ...]]:
+    """Shapes of the loop-invariant arrays (ndim >= 2: weights) that a ``while`` or ``scan``
+    body converts to bf16, each trip; invariance is followed through calls and the ops it
+    feeds (a reshaped or concatenated kernel is still a kernel)."""
+    from jax.extend.core import Literal, jaxprs_in_params
+
+    found = []
+
+    def walk(jaxpr, invariant):
+        for eqn in jaxpr.eqns:
+            ins = [v for v in eqn.invars if not isinstance(v, Literal)]
+            if eqn.primitive.name == "convert_element_type" and ins[0] in invariant \
+                    and ins[0].aval.ndim >= 2 and eqn.params["new_dtype"] == jnp.bfloat16:
+                found.append(tuple(ins[0].aval.shape))
+            if eqn.primitive.name in ("while", "scan"):
+                body, n = ((eqn.params["body_jaxpr"], eqn.params["body_nconsts"])
+                           if eqn.primitive.name == "while"
+                           else (eqn.params["jaxpr"], eqn.params["num_consts"]))
+                walk(body.jaxpr, set(body.jaxpr.invars[:n]))
+            else:
+                for sub in jaxprs_in_params(eqn.params):
+                    if len(sub.invars) == len(eqn.invars):
+                        walk(sub, {s for s, v in zip(sub.invars, eqn.invars, strict=True)
+                                   if isinstance(v, Literal) or v in invariant})
+            if ins and all(v in invariant for v in ins):
+                invariant.update(eqn.outvars)
+
+    walk(closed_jaxpr.jaxpr, set())
+    return found
+
+
+@pytest.mark.parametrize("wm", [BF16_WM, dataclasses.replace(
+    BF16_WM, cfg=dataclasses.replace(BF16_WM.cfg, stack_planner_networks=False))],
+    ids=["stacked", "unstacked"])
+def test_bf16_planner_casts_weights_outside_its_loops(wm):
+    """With bf16 activations every weight the MPPI loop multiplies by is cast once per agent
+    and control step, before the loops: the drawn critic heads' weights are per team in a
+    batched planner, and XLA left their converts inside the loop (docs/PERFORMANCE.md,
+    forty-second session). Checked on the program handed to XLA; the loops do convert
+    activations (the samples change every trip)."""
+    team = make_team(wm)
+    st = init_planner_state(wm, CFG)
+    jaxpr = jax.make_jaxpr(lambda t, s, o, k: plan(wm, CFG, t, s, o, k, 0.99))(
+        team, st, jnp.zeros((2, 6)), jax.random.key(0))
+    assert _weights_cast_in_loops(jaxpr) == []
+
+
 def test_traces_once():
     wm, params, obs = bowl()
     cfg = bcfg(iterations=2)
