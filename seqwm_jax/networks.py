@@ -49,7 +49,7 @@ def hidden_weights_in(dtype: Any, tree: dict) -> dict:
     The same function: a NormedLinear's Dense casts them to its ``dtype`` anyway. Done once by
     a caller that runs the layers inside a loop, the loop carries the cast weights instead of
     converting them every trip: XLA left those converts inside the MPPI loop, and for the drawn
-    critic heads, whose weights are per team, they moved 78 of the 809 GB of a 1,024-team
+    critic heads, whose weights are per team, they moved 78 of the 768 GB of a 1,024-team
     planning step with bf16 activations (H200 HLO, docs/PERFORMANCE.md)."""
     if dtype is None:
         return tree

@@ -287,3 +287,64 @@ def test_kernel_bytes_of_loop_fusions_read_what_their_threads_compute():
     bias = 101 * 4 + 4 + 4  # one agent's bias, down the chain of slices; the index; the sum
     assert moved == {"total": take + rowsum + bias, "kind/elementwise": take + rowsum,
                      "kind/reduce": bias}
+
+
+# Block-level (Triton) fusions tiled over their output: a LayerNorm-like row computation
+# over two stacked members whose root slices one member out reads that member's rows only;
+# one that slices the last (row) dimension, one whose reduction mixes the members, and the
+# same row slice emitted as a plain input fusion read all of their operand.
+_ROW_SLICES = """%add (a: f32[], b: f32[]) -> f32[] {
+  %a = f32[] parameter(0)
+  %b = f32[] parameter(1)
+  ROOT %s = f32[] add(%a, %b)
+}
+
+%centre_member (x: f32[2,64,8]) -> f32[1,64,8] {
+  %x = f32[2,64,8]{2,1,0} parameter(0)
+  %zero = f32[] constant(0)
+  %sums = f32[2,64]{1,0} reduce(%x, %zero), dimensions={2}, to_apply=%add
+  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={0,1}
+  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
+  ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}
+}
+
+%centre_half_rows (x: f32[2,64,8]) -> f32[2,64,4] {
+  %x = f32[2,64,8]{2,1,0} parameter(0)
+  %zero = f32[] constant(0)
+  %sums = f32[2,64]{1,0} reduce(%x, %zero), dimensions={2}, to_apply=%add
+  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={0,1}
+  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
+  ROOT %half = f32[2,64,4]{2,1,0} slice(%centred), slice={[0:2], [0:64], [0:4]}
+}
+
+%centre_across (x: f32[2,64,8]) -> f32[1,64,8] {
+  %x = f32[2,64,8]{2,1,0} parameter(0)
+  %zero = f32[] constant(0)
+  %sums = f32[64,8]{1,0} reduce(%x, %zero), dimensions={0}, to_apply=%add
+  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={1,2}
+  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
+  ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}
+}
+
+ENTRY %main (x: f32[2,64,8]) -> (f32[1,64,8], f32[2,64,4], f32[1,64,8], f32[1,64,8]) {
+  %x = f32[2,64,8]{2,1,0} parameter(0)
+  %m = f32[1,64,8]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_member, \
+backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
+  %h = f32[2,64,4]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_half_rows, \
+backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
+  %c = f32[1,64,8]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_across, \
+backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
+  %i = f32[1,64,8]{2,1,0} fusion(%x), kind=kInput, calls=%centre_member
+  ROOT %out = (f32[1,64,8]{2,1,0}, f32[2,64,4]{2,1,0}, f32[1,64,8]{2,1,0}, \
+f32[1,64,8]{2,1,0}) tuple(%m, %h, %c, %i)
+}
+"""
+
+
+def test_kernel_bytes_of_tiled_fusions_that_slice_rows():
+    moved = kernel_bytes(_ROW_SLICES, by_instruction=True)
+    member, both = 64 * 8 * 4, 2 * 64 * 8 * 4
+    assert moved["instruction/m"] == member + member   # one member's rows read and written
+    assert moved["instruction/h"] == both + both // 2  # the rows cut: every element read
+    assert moved["instruction/c"] == both + member     # the reduction mixes the members
+    assert moved["instruction/i"] == both + member     # not tiled over its output

@@ -317,8 +317,36 @@ def _elements(type_text: str) -> int:
     return max((math.prod(_dims(dims)) for _, dims in _TYPED.findall(type_text)), default=0)
 
 
+_ROW_BREAKING = (" dot(", " convolution(", " sort(", " scatter(", " reduce-window(", " gather(")
+
+
+def _shape(type_text: str) -> list[int]:
+    """The dimensions of an HLO array type (a tuple's first array)."""
+    found = _TYPED.search(type_text)
+    return _dims(found.group(2)) if found else []
+
+
+def _rows_sliced(body: list[str], root_line: str, sliced_type: str) -> float | None:
+    """For a block-level (Triton) fusion, which XLA tiles over its output: the fraction of
+    its computed rows that a ``slice`` root keeps, when the rows are independent (every
+    reduction runs over the last dimension, every transpose keeps it last, nothing
+    contracts or gathers) and the slice keeps the last dimension whole, so each tile reads
+    only its own rows of the operands; None otherwise."""
+    kept, whole = _shape(_output_type(root_line)), _shape(sliced_type)
+    if not kept or kept[-1] != whole[-1] or any(op in x for x in body for op in _ROW_BREAKING):
+        return None
+    types = {_name(x): _output_type(x) for x in body}
+    for x in body:
+        if " reduce(" in x or " transpose(" in x:
+            rank = len(_shape(types.get(_operands(x)[0], "")))
+            dims = _dims(re.search(r"dimensions=\{([\d,]*)\}", x).group(1))
+            if dims[-1:] != [rank - 1] or (" reduce(" in x and len(dims) != 1):
+                return None
+    return math.prod(kept) / math.prod(whole)
+
+
 def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
-                    output_type: str, loop: bool) -> int:
+                    output_type: str, loop: bool, tiled: bool = False) -> int:
     """The bytes one fusion reads and writes: each operand in full, except one that the
     fused computation only views and slices (only the slices are read, followed down
     chains: a dynamic-slice of one agent's flat vector, then the slice of one bias), an in-place
@@ -327,7 +355,10 @@ def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
     contracts (one thread per output element), an operand larger than the output: each
     output element reads at most one of its elements (a gather of two Q heads from an
     elementwise Adam step over the whole flat parameter vector computes, and reads, only
-    the two heads)."""
+    the two heads); and, in a block-level (``tiled``) fusion whose root slices rows of a
+    row-local computation, an operand the size of the sliced value: only the kept rows
+    (:func:`_rows_sliced`; XLA duplicates a LayerNorm + Mish fusion for each member that a
+    stacked network's consumers slice out)."""
     operand_bytes = [_type_bytes(t) for t in operand_types]
     output_bytes = _type_bytes(output_type)
     lines = {_name(x): x for x in body}
@@ -358,6 +389,10 @@ def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
         target, update = operands[root][:2]
         output_bytes = _type_bytes(_output_type(lines[update]))
         buffer, threads = target, _elements(_output_type(lines[update]))
+    rows, sliced = None, 0
+    if tiled and " slice(" in lines[root]:
+        sliced_type = _output_type(lines[operands[root][0]])
+        rows, sliced = _rows_sliced(body, lines[root], sliced_type), _elements(sliced_type)
     total = output_bytes
     for index, full in enumerate(operand_bytes):
         name = params.get(index)
@@ -367,6 +402,8 @@ def _fusion_traffic(body: list[str], root: str, operand_types: list[str],
         elements = _elements(operand_types[index])
         if elementwise and elements:
             full = min(full, threads * (operand_bytes[index] // elements))
+        if rows is not None and elements == sliced:
+            full = min(full, round(operand_bytes[index] * rows))
         total += full
     return total
 
@@ -398,7 +435,8 @@ def kernel_bytes(hlo_text: str, scopes: Sequence[str] = (),
         if " fusion(" in line:
             callee = re.search(r"calls=%?([\w.\-]+)", line).group(1)
             moved = _fusion_traffic(comps[callee], roots[callee], operand_types,
-                                    _output_type(line), "kind=kLoop" in line)
+                                    _output_type(line), "kind=kLoop" in line,
+                                    kernel_kind(line) == "triton")
         elif " dynamic-slice(" in line:
             moved = 2 * written
         elif " copy-start(" in line:  # (destination, source, context): one copy
