@@ -291,8 +291,9 @@ def test_kernel_bytes_of_loop_fusions_read_what_their_threads_compute():
 
 # Block-level (Triton) fusions tiled over their output: a LayerNorm-like row computation
 # over two stacked members whose root slices one member out reads that member's rows only;
-# one that slices the last (row) dimension, one whose reduction mixes the members, and the
-# same row slice emitted as a plain input fusion read all of their operand.
+# one that slices the last (row) dimension, one whose reduction mixes the members, one
+# that regroups the rows' features before slicing, and the same row slice emitted as a
+# plain input fusion read all of their operand.
 _ROW_SLICES = """%add (a: f32[], b: f32[]) -> f32[] {
   %a = f32[] parameter(0)
   %b = f32[] parameter(1)
@@ -326,6 +327,16 @@ _ROW_SLICES = """%add (a: f32[], b: f32[]) -> f32[] {
   ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}
 }
 
+%centre_regrouped (x: f32[2,64,8]) -> f32[1,128,4] {
+  %x = f32[2,64,8]{2,1,0} parameter(0)
+  %zero = f32[] constant(0)
+  %sums = f32[2,64]{1,0} reduce(%x, %zero), dimensions={2}, to_apply=%add
+  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={0,1}
+  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
+  %halves = f32[2,128,4]{2,1,0} bitcast(%centred)
+  ROOT %member = f32[1,128,4]{2,1,0} slice(%halves), slice={[0:1], [0:128], [0:4]}
+}
+
 ENTRY %main (x: f32[2,64,8]) -> (f32[1,64,8], f32[2,64,4], f32[1,64,8], f32[1,64,8]) {
   %x = f32[2,64,8]{2,1,0} parameter(0)
   %m = f32[1,64,8]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_member, \
@@ -335,8 +346,10 @@ backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_c
   %c = f32[1,64,8]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_across, \
 backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
   %i = f32[1,64,8]{2,1,0} fusion(%x), kind=kInput, calls=%centre_member
+  %g = f32[1,128,4]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_regrouped, \
+backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
   ROOT %out = (f32[1,64,8]{2,1,0}, f32[2,64,4]{2,1,0}, f32[1,64,8]{2,1,0}, \
-f32[1,64,8]{2,1,0}) tuple(%m, %h, %c, %i)
+f32[1,64,8]{2,1,0}, f32[1,128,4]{2,1,0}) tuple(%m, %h, %c, %i, %g)
 }
 """
 
@@ -348,3 +361,4 @@ def test_kernel_bytes_of_tiled_fusions_that_slice_rows():
     assert moved["instruction/h"] == both + both // 2  # the rows cut: every element read
     assert moved["instruction/c"] == both + member     # the reduction mixes the members
     assert moved["instruction/i"] == both + member     # not tiled over its output
+    assert moved["instruction/g"] == both + member     # a view regroups the rows' features

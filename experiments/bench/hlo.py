@@ -329,16 +329,22 @@ def _shape(type_text: str) -> list[int]:
 def _rows_sliced(body: list[str], root_line: str, sliced_type: str) -> float | None:
     """For a block-level (Triton) fusion, which XLA tiles over its output: the fraction of
     its computed rows that a ``slice`` root keeps, when the rows are independent (every
-    reduction runs over the last dimension, every transpose keeps it last, nothing
-    contracts or gathers) and the slice keeps the last dimension whole, so each tile reads
-    only its own rows of the operands; None otherwise."""
+    reduction runs over the last dimension, every transpose and view keeps it last and
+    whole, nothing contracts or gathers) and the slice keeps the last dimension whole, so
+    each tile reads only its own rows of the operands; None otherwise."""
     kept, whole = _shape(_output_type(root_line)), _shape(sliced_type)
     if not kept or kept[-1] != whole[-1] or any(op in x for x in body for op in _ROW_BREAKING):
         return None
     types = {_name(x): _output_type(x) for x in body}
     for x in body:
+        ops = _operands(x) if " parameter(" not in x else []
+        source = _shape(types.get(ops[0], "")) if ops else []
+        if any(op in x for op in _VIEWS) and math.prod(source) == math.prod(whole) and \
+                _shape(_output_type(x))[-1:] != source[-1:]:
+            return None  # a view of the rows' data that regroups their features (a view of
+            #              row statistics may regroup the rows themselves)
         if " reduce(" in x or " transpose(" in x:
-            rank = len(_shape(types.get(_operands(x)[0], "")))
+            rank = len(source)
             dims = _dims(re.search(r"dimensions=\{([\d,]*)\}", x).group(1))
             if dims[-1:] != [rank - 1] or (" reduce(" in x and len(dims) != 1):
                 return None
