@@ -294,63 +294,50 @@ def test_kernel_bytes_of_loop_fusions_read_what_their_threads_compute():
 # one that slices the last (row) dimension, one whose reduction mixes the members, one
 # that regroups the rows' features before slicing, and the same row slice emitted as a
 # plain input fusion read all of their operand.
+def _centring(name: str, out: str, stats: str, axes: str, tail: str) -> str:
+    """A fused computation that centres ``x (2, 64, 8)`` by sums over ``stats``'s reduced
+    axis (``axes``: the broadcast back) and ends in ``tail`` (lines ending in its ROOT)."""
+    reduced = "2" if axes == "0,1" else "0"
+    return f"""%{name} (x: f32[2,64,8]) -> {out} {{
+  %x = f32[2,64,8]{{2,1,0}} parameter(0)
+  %zero = f32[] constant(0)
+  %sums = {stats} reduce(%x, %zero), dimensions={{{reduced}}}, to_apply=%add
+  %means = f32[2,64,8]{{2,1,0}} broadcast(%sums), dimensions={{{axes}}}
+  %centred = f32[2,64,8]{{2,1,0}} subtract(%x, %means)
+{tail}
+}}
+"""
+
+
+_TILED = 'kind=kCustom, backend_config={"fusion_backend_config":{"kind":"__triton",' \
+    '"block_level_fusion_config":{}}}'
+_ROWS, _MEMBERS = ("f32[2,64]{1,0}", "0,1"), ("f32[64,8]{1,0}", "1,2")
 _ROW_SLICES = """%add (a: f32[], b: f32[]) -> f32[] {
   %a = f32[] parameter(0)
   %b = f32[] parameter(1)
   ROOT %s = f32[] add(%a, %b)
 }
-
-%centre_member (x: f32[2,64,8]) -> f32[1,64,8] {
-  %x = f32[2,64,8]{2,1,0} parameter(0)
-  %zero = f32[] constant(0)
-  %sums = f32[2,64]{1,0} reduce(%x, %zero), dimensions={2}, to_apply=%add
-  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={0,1}
-  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
-  ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}
-}
-
-%centre_half_rows (x: f32[2,64,8]) -> f32[2,64,4] {
-  %x = f32[2,64,8]{2,1,0} parameter(0)
-  %zero = f32[] constant(0)
-  %sums = f32[2,64]{1,0} reduce(%x, %zero), dimensions={2}, to_apply=%add
-  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={0,1}
-  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
-  ROOT %half = f32[2,64,4]{2,1,0} slice(%centred), slice={[0:2], [0:64], [0:4]}
-}
-
-%centre_across (x: f32[2,64,8]) -> f32[1,64,8] {
-  %x = f32[2,64,8]{2,1,0} parameter(0)
-  %zero = f32[] constant(0)
-  %sums = f32[64,8]{1,0} reduce(%x, %zero), dimensions={0}, to_apply=%add
-  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={1,2}
-  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
-  ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}
-}
-
-%centre_regrouped (x: f32[2,64,8]) -> f32[1,128,4] {
-  %x = f32[2,64,8]{2,1,0} parameter(0)
-  %zero = f32[] constant(0)
-  %sums = f32[2,64]{1,0} reduce(%x, %zero), dimensions={2}, to_apply=%add
-  %means = f32[2,64,8]{2,1,0} broadcast(%sums), dimensions={0,1}
-  %centred = f32[2,64,8]{2,1,0} subtract(%x, %means)
+""" + _centring("centre_member", "f32[1,64,8]", *_ROWS, """\
+  ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}""") \
+    + _centring("centre_half_rows", "f32[2,64,4]", *_ROWS, """\
+  ROOT %half = f32[2,64,4]{2,1,0} slice(%centred), slice={[0:2], [0:64], [0:4]}""") \
+    + _centring("centre_across", "f32[1,64,8]", *_MEMBERS, """\
+  ROOT %member = f32[1,64,8]{2,1,0} slice(%centred), slice={[0:1], [0:64], [0:8]}""") \
+    + _centring("centre_regrouped", "f32[1,128,4]", *_ROWS, """\
   %halves = f32[2,128,4]{2,1,0} bitcast(%centred)
-  ROOT %member = f32[1,128,4]{2,1,0} slice(%halves), slice={[0:1], [0:128], [0:4]}
-}
-
-ENTRY %main (x: f32[2,64,8]) -> (f32[1,64,8], f32[2,64,4], f32[1,64,8], f32[1,64,8]) {
-  %x = f32[2,64,8]{2,1,0} parameter(0)
-  %m = f32[1,64,8]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_member, \
-backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
-  %h = f32[2,64,4]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_half_rows, \
-backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
-  %c = f32[1,64,8]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_across, \
-backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
-  %i = f32[1,64,8]{2,1,0} fusion(%x), kind=kInput, calls=%centre_member
-  %g = f32[1,128,4]{2,1,0} fusion(%x), kind=kCustom, calls=%centre_regrouped, \
-backend_config={"fusion_backend_config":{"kind":"__triton","block_level_fusion_config":{}}}
-  ROOT %out = (f32[1,64,8]{2,1,0}, f32[2,64,4]{2,1,0}, f32[1,64,8]{2,1,0}, \
-f32[1,64,8]{2,1,0}, f32[1,128,4]{2,1,0}) tuple(%m, %h, %c, %i, %g)
-}
+  ROOT %member = f32[1,128,4]{2,1,0} slice(%halves), slice={[0:1], [0:128], [0:4]}""") \
+    + f"""
+ENTRY %main (x: f32[2,64,8]) -> (f32[1,64,8], f32[2,64,4], f32[1,64,8], f32[1,64,8], \
+f32[1,128,4]) {{
+  %x = f32[2,64,8]{{2,1,0}} parameter(0)
+  %m = f32[1,64,8]{{2,1,0}} fusion(%x), calls=%centre_member, {_TILED}
+  %h = f32[2,64,4]{{2,1,0}} fusion(%x), calls=%centre_half_rows, {_TILED}
+  %c = f32[1,64,8]{{2,1,0}} fusion(%x), calls=%centre_across, {_TILED}
+  %i = f32[1,64,8]{{2,1,0}} fusion(%x), kind=kInput, calls=%centre_member
+  %g = f32[1,128,4]{{2,1,0}} fusion(%x), calls=%centre_regrouped, {_TILED}
+  ROOT %out = (f32[1,64,8]{{2,1,0}}, f32[2,64,4]{{2,1,0}}, f32[1,64,8]{{2,1,0}}, \
+f32[1,64,8]{{2,1,0}}, f32[1,128,4]{{2,1,0}}) tuple(%m, %h, %c, %i, %g)
+}}
 """
 
 
