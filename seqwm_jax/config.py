@@ -22,6 +22,7 @@ MessageMode = Literal["seq", "dec", "cen"]
 TwoHotSpace = Literal["symlog", "value"]
 LayerNormForm = Literal["fast", "two_pass"]
 ActivationDtype = Literal["float32", "bfloat16"]
+MishForm = Literal["tanh_softplus", "rational"]
 PlannerMode = Literal["sequential", "blocking_free"]
 MatmulPrecision = Literal["default", "F32_F32_F32", "TF32_TF32_F32", "BF16_BF16_F32"]
 
@@ -140,14 +141,26 @@ class WorldModelConfig:
     writes bf16, Mish runs in bf16; every network's output (latents, logits, actions) is
     float32. Why: the update and the batched planner are bound by the bytes their kernels
     move, nearly all of it float32 activations and their gradients (H100: 22.9 GB per
-    update, 82% of its time; docs/PERFORMANCE.md, "Bytes"); bf16 halves them. Not yet timed
-    on a GPU, so off."""
+    update, 82% of its time; docs/PERFORMANCE.md, "Bytes"); bf16 halves them. Timed (H100):
+    88.2 -> 108.7 updates/s, 1,272 -> 1,853 collected env steps/s, the losses level, and 3 Gate
+    seeds learn with it as with float32; off until the other tasks' learning runs are in
+    (docs/RESULTS.md)."""
+
+    mish: MishForm = "tanh_softplus"
+    """How every hidden layer computes Mish; the same function (float32 results within ~5e-7
+    relative) and parameters either way. 'tanh_softplus': ``jax.nn.mish``, x·tanh(softplus(x)),
+    an exponential, a log1p and a tanh per element. 'rational': x·n/(n+2) with n = eˣ(eˣ+2)
+    (``math.mish_rational``), one exponential and a division. Why: the 1,024-team planner
+    evaluates Mish on 81 G elements per step, and with bf16 activations its LayerNorm + Mish
+    kernels are no longer bound by their bytes (docs/PERFORMANCE.md, "Forty-third session";
+    on the 2-core CPU the rational form is 4.4x cheaper). Not yet timed on a GPU, so off."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
                   "num_reward_heads", "input_pad_multiple")
         _one_of(self, "layer_norm", ("fast", "two_pass"))
         _one_of(self, "activation_dtype", ("float32", "bfloat16"))
+        _one_of(self, "mish", ("tanh_softplus", "rational"))
         if self.latent_dim % self.simnorm_dim:
             raise ValueError(
                 f"WorldModelConfig.latent_dim ({self.latent_dim}) must be a multiple of "

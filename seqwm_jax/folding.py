@@ -250,7 +250,8 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     bias0 = cast(stack(dyn.bias0, rew.bias0, 0), dtype)           # (M, w), outside the loops
 
     def run(kernel, bias, x):
-        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm, dtype)
+        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm, dtype,
+                           wm.hidden_activation)
         z_next = out.apply({"params": out_params}, h[0])
         heads = member_dense(rew_tree["Dense_0"], h[1:])          # (R, N, bins)
         return z_next, wm.score_reward_heads(heads, pessimism)
@@ -272,7 +273,8 @@ def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
 
     def q_logits(z, a):
         x = pad_features(concat(z, a), multiple)
-        h = stacked_hidden(layers, kernel, bias, x, wm.cfg.layer_norm, dtype)
+        h = stacked_hidden(layers, kernel, bias, x, wm.cfg.layer_norm, dtype,
+                           wm.hidden_activation)
         return member_dense(tree["Dense_0"], h)
 
     return q_logits

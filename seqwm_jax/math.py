@@ -102,6 +102,19 @@ def simnorm(x: jax.Array, group_size: int) -> jax.Array:
     return jax.nn.softmax(x, axis=-1).reshape(shape)
 
 
+def mish_rational(x: jax.Array) -> jax.Array:
+    """Mish, ``x · tanh(softplus(x))``, as ``x · n / (n + 2)`` with ``n = eˣ (eˣ + 2)``, since
+    ``tanh(log(1 + e)) = ((1 + e)² − 1) / ((1 + e)² + 1)``: one exponential and a division per
+    element where ``jax.nn.mish`` takes an exponential, a log1p and a tanh (float32 results
+    within ~5e-7 relative). The ratio reads ``x`` clipped at 20, where it is 1 in float32, so
+    ``n`` and the gradient stay finite. Computed in float32 at least, returned in ``x``'s
+    dtype; elementwise."""
+    wide = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+    e = jnp.exp(jnp.minimum(wide, 20.0))
+    n = e * (e + 2.0)
+    return (wide * (n / (n + 2.0))).astype(x.dtype)
+
+
 def two_distinct_heads(key: jax.Array, num_heads: int) -> jax.Array:
     """Two distinct ensemble members drawn uniformly (TD-MPC2's critic pair): ``(2,)`` int.
 

@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from seqwm_jax.math import simnorm
+from seqwm_jax.math import mish_rational, simnorm
 
 
 def padding(width: int, multiple: int) -> int:
@@ -150,13 +150,23 @@ def dense(features: int, kernel_init: Callable, pad_rows: int, x: Inputs,
     return nn.Dense(features, kernel_init=init, dtype=dtype)(x)
 
 
+_MISH = {"mish": jax.nn.mish, "mish_rational": mish_rational}
+
+
 def activate(x: jax.Array, activation: str, simnorm_dim: int = 8) -> jax.Array:
-    """A hidden layer's activation: 'mish', or 'simnorm' over groups of ``simnorm_dim``."""
-    return simnorm(x, simnorm_dim) if activation == "simnorm" else jax.nn.mish(x)
+    """A layer's activation: 'mish' (``jax.nn.mish``), 'mish_rational' (the same function with
+    one exponential, :func:`~seqwm_jax.math.mish_rational`), or 'simnorm' over groups of
+    ``simnorm_dim``."""
+    if activation == "simnorm":
+        return simnorm(x, simnorm_dim)
+    if activation not in _MISH:
+        raise ValueError(f"unknown activation {activation!r}; expected one of "
+                         f"{sorted(_MISH) + ['simnorm']}")
+    return _MISH[activation](x)
 
 
 class NormedLinear(nn.Module):
-    """Dense -> optional dropout -> LayerNorm -> activation ('mish' or 'simnorm').
+    """Dense -> optional dropout -> LayerNorm -> activation (:func:`activate`).
     ``pad_rows``: trailing input features that are zero padding (:func:`zero_padded_init`);
     ``norm``: the LayerNorm's form (:func:`layer_norm`); ``dtype``: of the matmul and the
     activations it writes (``WorldModelConfig.activation_dtype``; None: float32). A SimNorm
@@ -190,7 +200,8 @@ class MLP(nn.Module):
     layer's matmuls have aligned widths (a GPU float32 GEMM with a width that is not a multiple
     of 4 runs unvectorised kernels; docs/PERFORMANCE.md); the padded rows of the first kernel
     are zeros, so the function and the other rows' initial values are those of 1 (no padding).
-    ``norm``: every LayerNorm's form (:func:`layer_norm`). The input may be a tuple of parts
+    ``norm``: every LayerNorm's form (:func:`layer_norm`); ``activation``: the hidden layers'
+    (:func:`activate`: 'mish' or 'mish_rational'). The input may be a tuple of parts
     (:class:`SplitDense` for the first layer; the same parameters as their concatenation).
     ``dtype``: of the hidden layers' matmuls and activations (:class:`NormedLinear`); the
     output is float32 either way (a plain head promotes its input to its float32 kernel's
@@ -206,6 +217,7 @@ class MLP(nn.Module):
     input_multiple: int = 1
     norm: str = "fast"
     dtype: Any = None
+    activation: str = "mish"
 
     @nn.compact
     def __call__(self, x: Inputs, train: bool = False) -> jax.Array:
@@ -215,7 +227,7 @@ class MLP(nn.Module):
             pad = padding(x.shape[-1], self.input_multiple)
             x = pad_features(x, self.input_multiple)
         for i, width in enumerate(self.hidden):
-            x = NormedLinear(width, dropout=self.dropout if i == 0 else 0.0,
+            x = NormedLinear(width, self.activation, dropout=self.dropout if i == 0 else 0.0,
                              pad_rows=pad if i == 0 else 0, norm=self.norm,
                              dtype=self.dtype)(x, train)
         pad = 0 if self.hidden else pad
@@ -237,6 +249,7 @@ class Ensemble(nn.Module):
     input_multiple: int = 1
     norm: str = "fast"
     dtype: Any = None
+    activation: str = "mish"
 
     @nn.compact
     def __call__(self, x: Inputs, train: bool = False) -> jax.Array:
@@ -249,7 +262,7 @@ class Ensemble(nn.Module):
         )
         return stacked(self.hidden, self.out, dropout=self.dropout, zero_out=self.zero_out,
                        input_multiple=self.input_multiple, norm=self.norm,
-                       dtype=self.dtype)(x, train)
+                       dtype=self.dtype, activation=self.activation)(x, train)
 
 
 def concat(*xs: jax.Array) -> jax.Array:
@@ -288,23 +301,24 @@ def side_by_side(kernel: jax.Array) -> jax.Array:
 
 
 def stacked_hidden(layers: Sequence[dict], first_kernel: jax.Array, first_bias: jax.Array,
-                   x: jax.Array, norm: str, dtype: Any = None) -> jax.Array:
+                   x: jax.Array, norm: str, dtype: Any = None,
+                   activation: str = "mish") -> jax.Array:
     """The hidden layers of M networks that read the same ``x (..., in)``: ``-> (M, ..., w)``.
 
     ``layers``: each hidden ``NormedLinear``'s params stacked on (M, ...), in order (the
     first's ``Dense_0`` is ignored, and so is its dropout: inference); ``first_kernel (in, M·w)``
     (:func:`side_by_side`) and ``first_bias (M, w)`` replace it, so a caller may fold shared
     inputs into the bias. The same function as each network's own hidden layers (``dtype``
-    as theirs, :class:`NormedLinear`)."""
+    and ``activation`` as theirs, :class:`NormedLinear`)."""
     m, w = first_bias.shape
     h = (cast(x, dtype) @ cast(first_kernel, dtype)).reshape(*x.shape[:-1], m, w)
     h = jnp.moveaxis(h + cast(first_bias, dtype), -2, 0)
 
     def normalise(params, h):
-        return activate(layer_norm(norm, dtype).apply({"params": params}, h), "mish")
+        return activate(layer_norm(norm, dtype).apply({"params": params}, h), activation)
 
     h = jax.vmap(normalise)(layers[0]["LayerNorm_0"], h)
-    layer = NormedLinear(w, norm=norm, dtype=dtype)
+    layer = NormedLinear(w, activation, norm=norm, dtype=dtype)
     for params in layers[1:]:
         h = jax.vmap(lambda params, h: layer.apply({"params": params}, h))(params, h)
     return h

@@ -55,10 +55,16 @@ class WorldModel:
 
     @property
     def _layout(self) -> dict:
-        """The options every network shares: input padding, the LayerNorm's form and the
-        activations' dtype."""
+        """The options every network shares: input padding, the LayerNorm's form, the
+        activations' dtype and the hidden layers' Mish."""
         return {"input_multiple": self.cfg.input_pad_multiple, "norm": self.cfg.layer_norm,
-                "dtype": self.activation_dtype}
+                "dtype": self.activation_dtype, "activation": self.hidden_activation}
+
+    @property
+    def hidden_activation(self) -> str:
+        """The hidden layers' activation (``networks.activate``) of ``WorldModelConfig.mish``:
+        'mish' (``jax.nn.mish``) or 'mish_rational', the same function."""
+        return "mish_rational" if self.cfg.mish == "rational" else "mish"
 
     @property
     def activation_dtype(self) -> jnp.dtype | None:

@@ -349,3 +349,19 @@ def test_kernel_bytes_of_tiled_fusions_that_slice_rows():
     assert moved["instruction/c"] == both + member     # the reduction mixes the members
     assert moved["instruction/i"] == both + member     # not tiled over its output
     assert moved["instruction/g"] == both + member     # a view regroups the rows' features
+
+
+def test_elementwise_ops_count_fused_elements_per_loop_trip():
+    """Transcendentals inside fusions, loops and the costliest branch, counted by element:
+    5 trips of Mish (exp, log1p, tanh) on 64 × 32 plus a branch's 64 × 32 exponentials."""
+    from experiments.bench.hlo import elementwise_ops
+
+    def f(x, flag):
+        y = jax.lax.fori_loop(0, 5, lambda i, y: jax.nn.mish(y) + 1.0, x)
+        return jax.lax.cond(flag, lambda y: jnp.exp(2.0 * y), lambda y: y - 1.0, y)
+
+    x = jnp.ones((64, 32))
+    counted = elementwise_ops(jax.jit(f).lower(x, True).compile().as_text())
+    n = 64 * 32
+    assert counted["tanh"] == counted["log-plus-one"] == counted["tanh/f32"] == 5 * n, counted
+    assert counted["exponential"] == 6 * n, counted   # softplus's 5 trips and the branch

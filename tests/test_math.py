@@ -276,3 +276,20 @@ def test_mlp_and_ensemble_shapes():
     kernels = params["params"]["VmapMLP_0"]["NormedLinear_0"]["Dense_0"]["kernel"]
     assert kernels.shape == (5, 10, 32)
     assert not np.allclose(kernels[0], kernels[1])  # independent heads
+
+
+def test_mish_rational_is_jax_mish():
+    """``x · n/(n + 2)``, n = eˣ(eˣ + 2), is Mish: float32 values within 1e-6 relative (and
+    1e-30 absolute, where both underflow) from −100 to 100 and at the extremes, gradients
+    within 1e-5 and finite everywhere (the clip keeps eˣ finite), and a bf16 input gives bf16
+    within bf16 rounding of float32 Mish."""
+    x = jnp.concatenate([jnp.linspace(-100.0, 100.0, 20_001),
+                         jnp.array([-1e30, -88.0, 8.7, 20.0, 44.0, 89.0, 1e30])])
+    want, got = jax.nn.mish(x), math.mish_rational(x)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-30)
+    grad = jax.vmap(jax.grad(math.mish_rational))(x)
+    assert bool(jnp.isfinite(grad).all())
+    np.testing.assert_allclose(grad, jax.vmap(jax.grad(jax.nn.mish))(x), atol=1e-5)
+    low = math.mish_rational(x[:20_001].astype(jnp.bfloat16))
+    assert low.dtype == jnp.bfloat16
+    np.testing.assert_allclose(low.astype(jnp.float32), want[:20_001], rtol=8e-3, atol=1e-3)

@@ -470,3 +470,48 @@ def test_bf16_activations_give_nearly_the_float32_update_and_learn(state0, batch
     for name in ("consistency_loss", "reward_loss", "value_loss"):
         assert float(m[name]) < 0.7 * float(first[name]), (name, float(first[name]), m[name])
     assert float(m["skipped_total"]) == 0
+
+
+def _mish_terms(closed_jaxpr, width: int) -> int:
+    """How many ``tanh`` and ``log1p`` ops (``jax.nn.mish``'s) the program applies to arrays
+    ``width`` wide, every called, looped and differentiated sub-program walked. The actor's
+    tanh squash and symlog's log1p act on narrower arrays."""
+    from jax.extend.core import jaxprs_in_params
+
+    def count(jaxpr) -> int:
+        found = 0
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name in ("tanh", "log1p"):
+                found += eqn.outvars[0].aval.shape[-1:] == (width,)
+            found += sum(count(sub) for sub in jaxprs_in_params(eqn.params))
+        return found
+
+    return count(closed_jaxpr.jaxpr)
+
+
+def test_rational_mish_reaches_every_hidden_layer(state0, batch):
+    """``mish='rational'`` replaces ``jax.nn.mish`` in every hidden layer the update and the
+    planner evaluate (the encoder, dynamics, reward, critic and actor, their gradients, the
+    planner's stacked and folded networks): none of the update's or the plan's programs
+    applies a tanh or log1p to a hidden-width array, where the default form's do. Traced
+    only; ``math.mish_rational`` is tested against ``jax.nn.mish`` in tests/test_math.py."""
+    from seqwm_jax.config import PlannerConfig
+    from seqwm_jax.planner import init_planner_state, plan
+
+    width, key = model_cfg("seq").mlp_dim, jax.random.key(0)
+    pcfg = PlannerConfig(horizon=2, iterations=2, num_samples=16, num_pi_trajs=2,
+                         num_elites=4)
+    obs = jnp.zeros((SPEC.num_agents, SPEC.obs_size))
+
+    def terms(form: str, stacked: bool) -> tuple[int, int]:
+        wm = WorldModel(dataclasses.replace(model_cfg("seq"), mish=form,
+                                            stack_planner_networks=stacked), SPEC)
+        update = jax.make_jaxpr(lambda s, b, k: A.update(wm, UCFG, s, b, k))
+        planned = jax.make_jaxpr(lambda p, s, o, k: plan(wm, pcfg, p, s, o, k, 0.99))
+        return (_mish_terms(update(state0, batch, key), width),
+                _mish_terms(planned(state0.params, init_planner_state(wm, pcfg), obs, key),
+                            width))
+
+    for stacked in (True, False):
+        default, rational = terms("tanh_softplus", stacked), terms("rational", stacked)
+        assert min(default) > 0 and rational == (0, 0), (stacked, default, rational)

@@ -37,6 +37,7 @@ from typing import Any
 from experiments.bench.hlo import (
     census,
     costliest_instructions,
+    elementwise_ops,
     instruction_scopes,
     kernel_bytes,
     loop_census,
@@ -124,6 +125,8 @@ def print_hlo(path: str, phases: Sequence[str] = PLANNER_SCOPES + UPDATE_SCOPES
         hlo = f.read()
     print(census(hlo, phases))
     print({k: f"{v / 1e6:.1f} MB" for k, v in sorted(kernel_bytes(hlo, phases).items())})
+    print({k: f"{v / 1e9:.1f} G elements" for k, v in sorted(elementwise_ops(hlo).items())
+           if "/" not in k})
     for loop in loop_census(hlo):
         print(f"loop {loop['body']}: {loop['trips']} trips x {loop['per_trip']} launches "
               f"{loop['kinds']}")

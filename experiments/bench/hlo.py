@@ -24,6 +24,9 @@ around it; fusions are entered, and of a ``conditional`` only the costliest bran
   kind and scope (or instruction); over the measured copy bandwidth, the bytes term of the
   call's time (docs/PERFORMANCE.md, "Bytes"); :func:`costliest_instructions`, the
   instructions that move the most.
+- :func:`elementwise_ops`: how many elements each transcendental (or any named) elementwise
+  op computes per call, inside fusions too: the arithmetic term of a fused kernel that its
+  bytes do not show (Mish's exp, log1p and tanh, docs/PERFORMANCE.md).
 
     compiled = jax.jit(f).lower(*args).compile()
     matmul_flops(compiled.as_text(), by_width={"1547 wide": 1547})
@@ -106,6 +109,32 @@ def _walk(comps: dict[str, list[str]], name: str, trips: int, visit: Visit,
             _walk(comps, callee, trips, visit, total, pick, enter_fusions)
         else:
             visit(line, shapes, trips, total)
+
+
+TRANSCENDENTAL = ("exponential", "exponential-minus-one", "log", "log-plus-one", "tanh",
+                  "logistic", "rsqrt", "sqrt", "power", "divide", "sine", "cosine")
+"""Elementwise HLO ops that cost a GPU thread many instructions (or a special-function
+unit's), unlike an add or a multiply."""
+
+
+def elementwise_ops(hlo_text: str, ops: Sequence[str] = TRANSCENDENTAL) -> dict[str, int]:
+    """``{op: elements}``: how many elements each of ``ops`` computes per call of the
+    optimised HLO text, fused or not, every loop trip counted (the costliest branch of a
+    conditional), as ``{op}/{dtype}`` too (``tanh/f32``)."""
+    comps, entry = _computations(hlo_text)
+    pattern = re.compile(r"= (\w+)\[([\d,]*)\]\S* (" + "|".join(map(re.escape, ops)) + r")\(")
+
+    def visit(line: str, shapes: dict, trips: int, total: collections.Counter) -> None:
+        if found := pattern.search(line):
+            elements = math.prod(_dims(found.group(2))) * trips
+            total["total"] += elements   # what a conditional's costliest branch is picked by
+            total[found.group(3)] += elements
+            total[f"{found.group(3)}/{found.group(1)}"] += elements
+
+    counts: collections.Counter = collections.Counter()
+    _walk(comps, entry, 1, visit, counts)
+    counts.pop("total", None)
+    return dict(counts)
 
 
 def matmul_flops(hlo_text: str, by_width: dict[str, int] | None = None,
