@@ -138,7 +138,7 @@ class WorldModelConfig:
     """The dtype of the hidden layers' activations, in training and planning alike.
     'bfloat16': every hidden layer's matmul reads bf16 inputs and weights (the parameters
     stay float32) and writes bf16, its LayerNorm computes its statistics in float32 and
-    writes bf16, Mish runs in bf16; every network's output (latents, logits, actions) is
+    writes bf16, Mish writes bf16; every network's output (latents, logits, actions) is
     float32. Why: the update and the batched planner are bound by the bytes their kernels
     move, nearly all of it float32 activations and their gradients (H100: 22.9 GB per
     update, 82% of its time; docs/PERFORMANCE.md, "Bytes"); bf16 halves them. Timed (H100):
@@ -151,9 +151,10 @@ class WorldModelConfig:
     relative) and parameters either way. 'tanh_softplus': ``jax.nn.mish``, x·tanh(softplus(x)),
     an exponential, a log1p and a tanh per element. 'rational': x·n/(n+2) with n = eˣ(eˣ+2)
     (``math.mish_rational``), one exponential and a division. Why: the 1,024-team planner
-    evaluates Mish on 81 G elements per step, and with bf16 activations its LayerNorm + Mish
-    kernels are no longer bound by their bytes (docs/PERFORMANCE.md, "Forty-third session";
-    on the 2-core CPU the rational form is 4.4x cheaper). Not yet timed on a GPU, so off."""
+    evaluates Mish on 81 G elements per step, and by that count, with bf16 activations, its
+    LayerNorm + Mish kernels wait on their arithmetic more than on their bytes
+    (docs/PERFORMANCE.md, "Forty-third session"). On the 2-core CPU the 4-team planner step
+    at paper sizes is 24-27% faster with it. Not yet timed on a GPU, so off."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",
