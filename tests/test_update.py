@@ -18,7 +18,8 @@ from conftest import FAST_COMPILE
 
 from seqwm_jax import agent as A
 from seqwm_jax import losses
-from seqwm_jax.config import Config, UpdateConfig, WorldModelConfig
+from seqwm_jax.config import Config, PlannerConfig, UpdateConfig, WorldModelConfig
+from seqwm_jax.planner import init_planner_state, plan
 from seqwm_jax.types import Batch
 from seqwm_jax.world_model import EnvSpec, WorldModel
 
@@ -495,9 +496,6 @@ def test_rational_mish_reaches_every_hidden_layer(state0, batch):
     planner's stacked and folded networks): none of the update's or the plan's programs
     applies a tanh or log1p to a hidden-width array, where the default form's do. Traced
     only; ``math.mish_rational`` is tested against ``jax.nn.mish`` in tests/test_math.py."""
-    from seqwm_jax.config import PlannerConfig
-    from seqwm_jax.planner import init_planner_state, plan
-
     width, key = model_cfg("seq").mlp_dim, jax.random.key(0)
     pcfg = PlannerConfig(horizon=2, iterations=2, num_samples=16, num_pi_trajs=2,
                          num_elites=4)
