@@ -109,10 +109,13 @@ def training_table(groups: dict[str, Runs], upto: float) -> str:
         if max(r[-1]["env_steps"] for r in runs) < upto:
             continue  # the setting did not get that far
         rates, counts = zip(*(training_success(r, upto) for r in runs), strict=True)
-        m, ci = mean_ci(np.array(rates))
-        ci_text = "" if math.isnan(ci) else f" ± {ci:.2f}"
-        lines.append(f"| {name} | {len(runs)} | {int(sum(counts))} | {m:.2f}{ci_text} | "
-                     f"{', '.join(f'{x:.2f}' for x in rates)} |")
+        known = [rate for rate in rates if not math.isnan(rate)]  # NaN: no episode ended yet
+        success = "–"
+        if known:
+            m, ci = mean_ci(np.array(known))
+            success = f"{m:.2f}" + ("" if math.isnan(ci) else f" ± {ci:.2f}")
+        lines.append(f"| {name} | {len(runs)} | {int(sum(counts))} | {success} | "
+                     f"{', '.join('–' if math.isnan(x) else f'{x:.2f}' for x in rates)} |")
     return "\n".join(lines)
 
 

@@ -56,6 +56,18 @@ def test_training_table_weights_episodes_up_to_the_step(results):
     assert "task_card" not in rt.training_table(groups, 10_000)  # no seed got that far
 
 
+def test_training_table_leaves_out_seeds_with_no_episode_by_the_step(results):
+    # Gate-5's 300-step episodes of 128 synchronous envs end only at step 38,400: a seed
+    # with none by the step is shown as '–' and left out of the mean, not averaged as NaN.
+    groups = rt.load_groups(results, "metrics.csv")
+    runs = [[{**row, "episodes": 0} if row["env_steps"] <= 150 else row for row in run]
+            for run in groups["task_card"]]
+    assert "| task_card | 3 | 0 | – | –, –, – |" in rt.training_table({"task_card": runs}, 150)
+    runs[2] = groups["task_card"][2]
+    assert "| task_card | 3 | 8 | 0.75 | –, –, 0.75 |" in rt.training_table(
+        {"task_card": runs}, 150)
+
+
 def test_gzipped_metrics_read_as_the_plain_csv(results):
     plain = rt.load_groups(results, "metrics.csv")
     seed0 = os.path.join(results, "task_card", "seed0", "metrics.csv")
