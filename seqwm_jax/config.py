@@ -146,15 +146,16 @@ class WorldModelConfig:
     seeds learn with it as with float32; off until the other tasks' learning runs are in
     (docs/RESULTS.md)."""
 
-    mish: MishForm = "tanh_softplus"
+    mish: MishForm = "rational"
     """How every hidden layer computes Mish; the same function (float32 results within ~5e-7
-    relative) and parameters either way. 'tanh_softplus': ``jax.nn.mish``, x·tanh(softplus(x)),
-    an exponential, a log1p and a tanh per element. 'rational': x·n/(n+2) with n = eˣ(eˣ+2)
-    (``math.mish_rational``), one exponential and a division. Why: the 1,024-team planner
-    evaluates Mish on 81 G elements per step, and by that count, with bf16 activations, its
-    LayerNorm + Mish kernels wait on their arithmetic more than on their bytes
-    (docs/PERFORMANCE.md, "Forty-third session"). On the 2-core CPU the 4-team planner step
-    at paper sizes is 24-27% faster with it. Not yet timed on a GPU, so off."""
+    relative) and parameters either way. 'rational': x·n/(n+2) with n = eˣ(eˣ+2)
+    (``math.mish_rational``), one exponential and a division per element. 'tanh_softplus':
+    ``jax.nn.mish``, x·tanh(softplus(x)), an exponential, a log1p and a tanh. Why: the batched
+    planner evaluates Mish on 81 G elements per 1,024-team step, and its LayerNorm + Mish
+    kernels wait on that arithmetic (H200: 1,024 teams 731.5 -> 670.4 ms in float32, 495.8 ->
+    356.5 ms with bf16 activations; 128 teams 95.1 -> 87.9 ms; one team level;
+    docs/PERFORMANCE.md, "Forty-fourth session"). A saved config.json from before this field
+    existed loads as 'tanh_softplus', what it trained with."""
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "mlp_dim", "num_enc_layers", "simnorm_dim", "num_q",

@@ -370,7 +370,7 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 # trained with the value given here (its checkpoint's shapes, its LayerNorm's and planner's
 # rounding), not today's default.
 _SAVED_BEFORE = {"model": {"input_pad_multiple": 1, "layer_norm": "fast",
-                           "stack_planner_networks": False}}
+                           "stack_planner_networks": False, "mish": "tanh_softplus"}}
 
 
 def config_from_json(blob: dict[str, Any]) -> Config:

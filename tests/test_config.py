@@ -47,10 +47,10 @@ def test_valid_overrides_land_in_a_new_frozen_config():
 
 
 def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
-    """A run saved before ``input_pad_multiple`` (``layer_norm``, ``stack_planner_networks``)
-    existed trained unpadded networks (flax's LayerNorm, unstacked planner networks), so
-    loading its config.json gives 1 ('fast', False), not today's default; a saved value is
-    kept."""
+    """A run saved before ``input_pad_multiple`` (``layer_norm``, ``stack_planner_networks``,
+    ``mish``) existed trained unpadded networks (flax's LayerNorm, unstacked planner networks,
+    ``jax.nn.mish``), so loading its config.json gives 1 ('fast', False, 'tanh_softplus'), not
+    today's default; a saved value is kept."""
     from seqwm_jax.train import config_from_json, config_to_json
 
     saved = config_to_json(preset("smoke"))
@@ -64,3 +64,6 @@ def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
     del saved["model"]["stack_planner_networks"]
     assert preset("smoke").model.stack_planner_networks
     assert not config_from_json(saved).model.stack_planner_networks
+    del saved["model"]["mish"]
+    assert preset("smoke").model.mish == "rational"
+    assert config_from_json(saved).model.mish == "tanh_softplus"

@@ -349,9 +349,11 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
 
     fast, slow = run(p, obs, e, acts)
     assert float(jnp.std(fast[0])) > 1e-3                   # the values are not degenerate
-    tol = 3e-2 if wm.cfg.activation_dtype == "bfloat16" else 1e-4
+    # bf16: the two paths round apart by up to ~0.06 on values of spread ~0.9 (either Mish
+    # form); a wrong fold moves them by the spread.
+    atol, rtol = (8e-2, 3e-2) if wm.cfg.activation_dtype == "bfloat16" else (1e-4, 1e-4)
     for f, s in zip(jax.tree.leaves(fast), jax.tree.leaves(slow), strict=True):
-        np.testing.assert_allclose(f, s, atol=tol, rtol=tol)
+        np.testing.assert_allclose(f, s, atol=atol, rtol=rtol)
     if pessimism:  # and the penalty is there: the pessimistic values lie below the mixture's
         plain = jax.jit(lambda p: _sequence_values(generic_model(wm, p, obs, e, k), acts,
                                                    0.9, k))(p)

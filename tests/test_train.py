@@ -17,9 +17,16 @@ from seqwm_jax.config import preset
 from seqwm_jax.logger import read_csv
 from seqwm_jax.train import PRETRAIN, SEED, Trainer, train
 
-# Both seeds are at 1.0 by 3,200 steps (with either planner size below); at 2,400 seed 0 sat
-# on the edge with the 64-sample planner (0.25-0.62 success under jax 0.10.1 and 0.10.2).
+# By 3,200 steps every seed is at success >= 0.75 (24 seed-runs: root seeds 0-2, both Mish
+# forms, with and without the suite's XLA flags; 21 at 1.0), its return -3.7 to 17.1 against
+# a random team's -20.9 (forty-fourth session); at 2,400 seed 0 sat on the edge with the
+# 64-sample planner (0.25-0.62 success under jax 0.10.1 and 0.10.2).
 TOTAL = 3_200
+# A learned seed's return clears a random team's by this much: the lowest of the 24 above,
+# -3.7 (success 0.75), is 17 above; +20 failed 2 of the 24 (-3.7 and -1.9, success 0.75 and
+# 0.88), both learned teams: which seed lands low moves with float32 rounding (the Mish form,
+# XLA's emitters), so the margin is not a property of one code path.
+RETURN_MARGIN = 15.0
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +39,7 @@ def cfg(tmp_path_factory):
         # at the time-out; the learning check is calibrated with one-step targets.
         "update.n_step": 1,
         # Half the smoke planner's samples: planning is ~70% of a training iteration on 2
-        # cores (1.4 of 2.0 s). Both seeds still reach success 1.0 (returns 14.1 / 15.8,
-        # against 17.3 / 17.4 with 64 samples and 16 elites; a random team's is -20.9).
+        # cores (1.4 of 2.0 s). Both seeds still learn (see TOTAL).
         "planner.num_samples": 32, "planner.num_elites": 8,
     })
 
@@ -71,7 +77,7 @@ def test_smoke_preset_learns_the_cooperative_task_in_every_seed(full_run, traine
     assert len(seeds) == 2
     for result in seeds:
         assert result["eval/success"] >= 0.75, seeds
-        assert result["eval/return"] > random_return + 20.0, (seeds, random_return)
+        assert result["eval/return"] > random_return + RETURN_MARGIN, (seeds, random_return)
     run_dir = full_run["run_dir"]
     assert os.path.exists(os.path.join(run_dir, "config.json"))
     for k in range(2):

@@ -494,7 +494,7 @@ def test_rational_mish_reaches_every_hidden_layer(state0, batch):
     """``mish='rational'`` replaces ``jax.nn.mish`` in every hidden layer the update and the
     planner evaluate (the encoder, dynamics, reward, critic and actor, their gradients, the
     planner's stacked and folded networks): none of the update's or the plan's programs
-    applies a tanh or log1p to a hidden-width array, where the default form's do. Traced
+    applies a tanh or log1p to a hidden-width array, where those of 'tanh_softplus' do. Traced
     only; ``math.mish_rational`` is tested against ``jax.nn.mish`` in tests/test_math.py."""
     width, key = model_cfg("seq").mlp_dim, jax.random.key(0)
     pcfg = PlannerConfig(horizon=2, iterations=2, num_samples=16, num_pi_trajs=2,
@@ -511,5 +511,5 @@ def test_rational_mish_reaches_every_hidden_layer(state0, batch):
                             width))
 
     for stacked in (True, False):
-        default, rational = terms("tanh_softplus", stacked), terms("rational", stacked)
-        assert min(default) > 0 and rational == (0, 0), (stacked, default, rational)
+        tanh_softplus, rational = terms("tanh_softplus", stacked), terms("rational", stacked)
+        assert min(tanh_softplus) > 0 and rational == (0, 0), (stacked, tanh_softplus, rational)

@@ -253,10 +253,10 @@ def test_q_value_uses_two_distinct_random_heads():
     seen = set()
     for avg, low in values:
         pairs = [(i, j) for i in range(5) for j in range(i + 1, 5)
-                 if np.allclose(avg, (every[i] + every[j]) / 2, atol=1e-5)]
+                 if np.allclose(avg, (every[i] + every[j]) / 2, rtol=1e-5, atol=1e-5)]
         assert len(pairs) == 1
-        i, j = pairs[0]
-        np.testing.assert_allclose(low, np.minimum(every[i], every[j]), atol=1e-5)
+        i, j = pairs[0]  # the same heads through two programs: float32 rounding apart
+        np.testing.assert_allclose(low, np.minimum(every[i], every[j]), rtol=1e-5, atol=1e-5)
         seen.add(pairs[0])
     assert len(seen) == 10  # every pair of distinct heads gets drawn
 
