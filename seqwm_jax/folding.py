@@ -222,7 +222,10 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     """``(ctx, first_step, step)`` with the dynamics and the reward heads as one stacked
     network of ``1 + num_reward_heads`` members (``networks.stacked_hidden``): one matmul per
     hidden layer for all of them. The same function as :func:`_separate_steps`; the stacked
-    first kernels and biases are built once per agent and control step, outside the loops."""
+    first kernels and biases are built once per agent and control step, outside the loops.
+    With ``WorldModelConfig.fuse_action_rows`` the first layer matmuls ``z`` alone and adds
+    ``a``'s rows by ``networks.rank_update`` (at ``h = 0``, no matmul at all), so no
+    per-sample ``[z, a]`` is joined."""
     one_head = wm.cfg.num_reward_heads == 1
     multiple, norm, dtype = wm.cfg.input_pad_multiple, wm.cfg.layer_norm, wm.activation_dtype
 
@@ -245,39 +248,50 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     out = NormedLinear(wm.cfg.latent_dim, "simnorm", simnorm_dim=wm.cfg.simnorm_dim, norm=norm,
                        dtype=dtype)
     out_params = dyn_params[f"NormedLinear_{len(names)}"]
-    kernel_za = cast(side_by_side(stack(dyn.rows_za, rew.rows_za, 0)), dtype)
-    kernel_a = cast(side_by_side(stack(dyn.rows_a, rew.rows_a, 0)), dtype)
     bias0 = cast(stack(dyn.bias0, rew.bias0, 0), dtype)           # (M, w), outside the loops
+    ctx = {"stacked": stack(dyn.bias, rew.bias, 1)}               # (H+1, M, w)
 
-    def run(kernel, bias, x):
-        h = stacked_hidden(layers, kernel, bias, pad_features(x, multiple), norm, dtype,
-                           wm.hidden_activation)
+    def run(kernel, bias, x, side=None):
+        h = stacked_hidden(layers, kernel, bias, x, norm, dtype, wm.hidden_activation, side)
         z_next = out.apply({"params": out_params}, h[0])
         heads = member_dense(rew_tree["Dense_0"], h[1:])          # (R, N, bins)
         return z_next, wm.score_reward_heads(heads, pessimism)
 
-    return ({"stacked": stack(dyn.bias, rew.bias, 1)},            # (H+1, M, w)
-            lambda a: run(kernel_a, bias0, a),
-            lambda c, z, a: run(kernel_za, c["stacked"], concat(z, a)))
+    if wm.cfg.fuse_action_rows:  # z through the matmul, a as multiply-adds (rank_update)
+        d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
+        kernel_z = cast(side_by_side(stack(dyn.rows_za, rew.rows_za, 0)[..., :d_z, :]), dtype)
+        rows_a = side_by_side(stack(dyn.rows_a, rew.rows_a, 0)[..., :a_dim, :])
+        return (ctx, lambda a: run(None, bias0, None, (a, rows_a)),
+                lambda c, z, a: run(kernel_z, c["stacked"], z, (a, rows_a)))
+    kernel_za = cast(side_by_side(stack(dyn.rows_za, rew.rows_za, 0)), dtype)
+    kernel_a = cast(side_by_side(stack(dyn.rows_a, rew.rows_a, 0)), dtype)
+    return (ctx, lambda a: run(kernel_a, bias0, pad_features(a, multiple)),
+            lambda c, z, a: run(kernel_za, c["stacked"], pad_features(concat(z, a), multiple)))
 
 
 def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
     """The two drawn critic heads as one stacked network: ``(z, a) -> logits (2, N, bins)``,
     the same function as their Ensemble with the folded first layer."""
     # The drawn heads' weights are per team: cast once here, not in every MPPI iteration.
-    dtype = wm.activation_dtype
+    dtype, norm, act = wm.activation_dtype, wm.cfg.layer_norm, wm.hidden_activation
     tree = hidden_weights_in(dtype, members(critic))
     layers = [tree[n] for n in hidden_names(tree)]
-    kernel, multiple = cast(side_by_side(crit.rows_za), dtype), wm.cfg.input_pad_multiple
     bias = cast(crit.bias[0], dtype)
+    if wm.cfg.fuse_action_rows:  # as in _stacked_steps
+        d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
+        kernel_z = cast(side_by_side(crit.rows_za[..., :d_z, :]), dtype)
+        rows_a = side_by_side(crit.rows_za[..., d_z: d_z + a_dim, :])
 
-    def q_logits(z, a):
-        x = pad_features(concat(z, a), multiple)
-        h = stacked_hidden(layers, kernel, bias, x, wm.cfg.layer_norm, dtype,
-                           wm.hidden_activation)
-        return member_dense(tree["Dense_0"], h)
+        def hidden(z, a):
+            return stacked_hidden(layers, kernel_z, bias, z, norm, dtype, act, (a, rows_a))
+    else:
+        kernel, multiple = cast(side_by_side(crit.rows_za), dtype), wm.cfg.input_pad_multiple
 
-    return q_logits
+        def hidden(z, a):
+            x = pad_features(concat(z, a), multiple)
+            return stacked_hidden(layers, kernel, bias, x, norm, dtype, act)
+
+    return lambda z, a: member_dense(tree["Dense_0"], hidden(z, a))
 
 
 def agent_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,

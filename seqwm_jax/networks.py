@@ -300,19 +300,37 @@ def side_by_side(kernel: jax.Array) -> jax.Array:
     return jnp.moveaxis(kernel, 0, 1).reshape(d_in, m * w)
 
 
-def stacked_hidden(layers: Sequence[dict], first_kernel: jax.Array, first_bias: jax.Array,
-                   x: jax.Array, norm: str, dtype: Any = None,
-                   activation: str = "mish") -> jax.Array:
+def rank_update(u: jax.Array, rows: jax.Array) -> jax.Array:
+    """``u (..., A) @ rows (A, F)`` as A broadcast multiply-adds in float32: ``-> (..., F)``.
+
+    Unrolled over the A columns on purpose: a dot this thin is a GPU kernel of its own that
+    writes all of ``(..., F)``, where multiply-adds fuse into the kernel that consumes them."""
+    u, rows = u.astype(jnp.float32), rows.astype(jnp.float32)
+    out = u[..., :1] * rows[0]
+    for i in range(1, u.shape[-1]):
+        out = out + u[..., i: i + 1] * rows[i]
+    return out
+
+
+def stacked_hidden(layers: Sequence[dict], first_kernel: jax.Array | None,
+                   first_bias: jax.Array, x: jax.Array | None, norm: str, dtype: Any = None,
+                   activation: str = "mish",
+                   side: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
     """The hidden layers of M networks that read the same ``x (..., in)``: ``-> (M, ..., w)``.
 
     ``layers``: each hidden ``NormedLinear``'s params stacked on (M, ...), in order (the
     first's ``Dense_0`` is ignored, and so is its dropout: inference); ``first_kernel (in, M·w)``
     (:func:`side_by_side`) and ``first_bias (M, w)`` replace it, so a caller may fold shared
-    inputs into the bias. The same function as each network's own hidden layers (``dtype``
-    and ``activation`` as theirs, :class:`NormedLinear`)."""
+    inputs into the bias. ``side = (u (..., A), rows (A, M·w))`` adds a few more input columns
+    by :func:`rank_update` instead of through the matmul (``x`` and ``first_kernel`` may then
+    be None: no matmul). The same function as each network's own hidden layers (``dtype`` and
+    ``activation`` as theirs, :class:`NormedLinear`)."""
     m, w = first_bias.shape
-    h = (cast(x, dtype) @ cast(first_kernel, dtype)).reshape(*x.shape[:-1], m, w)
-    h = jnp.moveaxis(h + cast(first_bias, dtype), -2, 0)
+    batch = (x if x is not None else side[0]).shape[:-1]
+    h = 0.0 if x is None else cast(x, dtype) @ cast(first_kernel, dtype)
+    if side is not None:
+        h = cast(rank_update(*side) + h, dtype or jnp.float32)
+    h = jnp.moveaxis(h.reshape(*batch, m, w) + cast(first_bias, dtype), -2, 0)
 
     def normalise(params, h):
         return activate(layer_norm(norm, dtype).apply({"params": params}, h), activation)

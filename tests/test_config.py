@@ -21,6 +21,8 @@ from seqwm_jax.config import Config, TrainConfig, env_overrides, preset
     ({"model.activation_dtype": "float16"}, "WorldModelConfig.activation_dtype"),
     ({"planner.reward_pessimism": -1.0}, "PlannerConfig.reward_pessimism"),
     ({"planner.reward_pessimism": 1.0}, "WorldModelConfig.num_reward_heads"),  # needs 2+ heads
+    ({"model.fuse_action_rows": True, "model.stack_planner_networks": False},
+     "WorldModelConfig.fuse_action_rows"),  # changes the stacked networks only
 ])
 def test_bad_option_names_the_field(override, named):
     with pytest.raises(ValueError, match=named.replace(".", r"\.")):

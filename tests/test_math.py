@@ -293,3 +293,18 @@ def test_mish_rational_is_jax_mish():
     low = math.mish_rational(x[:20_001].astype(jnp.bfloat16))
     assert low.dtype == jnp.bfloat16
     np.testing.assert_allclose(low.astype(jnp.float32), want[:20_001], rtol=8e-3, atol=1e-3)
+
+
+def test_rank_update_is_the_thin_matmul_as_multiply_adds():
+    """``networks.rank_update(u, rows)`` is ``u @ rows`` in float32 for any batch shape and
+    input dtype, and the program holds no dot (the point: it stays elementwise)."""
+    from seqwm_jax.networks import rank_update
+
+    u = jax.random.normal(jax.random.key(0), (2, 5, 3))
+    rows = jax.random.normal(jax.random.key(1), (3, 7))
+    want = jnp.einsum("...a,af->...f", u, rows, precision="highest")
+    np.testing.assert_allclose(rank_update(u, rows), want, rtol=1e-6, atol=1e-6)
+    low = rank_update(u.astype(jnp.bfloat16), rows)
+    assert low.dtype == jnp.float32 and low.shape == (2, 5, 7)
+    jaxpr = str(jax.make_jaxpr(rank_update)(u, rows))
+    assert "dot_general" not in jaxpr, jaxpr

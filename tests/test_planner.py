@@ -314,20 +314,29 @@ UNSTACKED_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
 # Hidden activations in bf16: the fold and the stacking round differently, so to bf16's
 # precision (8 bits of mantissa) only.
 BF16_WM = WorldModel(dataclasses.replace(WM.cfg, activation_dtype="bfloat16"), WM.spec)
+# The stacked first layers with the action's rows as multiply-adds, not in the matmul.
+FUSED_ACTION_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
+                                                          fuse_action_rows=True), WM.spec)
+FUSED_ACTION_BF16_WM = WorldModel(dataclasses.replace(BF16_WM.cfg, fuse_action_rows=True),
+                                  WM.spec)
 
 
 @pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5), (UNPADDED_WM, 0.0),
                                           (SPLIT_WM, 0.0), (UNSTACKED_WM, 0.0),
-                                          (UNSTACKED_ENSEMBLE_WM, 1.5), (BF16_WM, 0.0)],
+                                          (UNSTACKED_ENSEMBLE_WM, 1.5), (BF16_WM, 0.0),
+                                          (FUSED_ACTION_ENSEMBLE_WM, 1.5),
+                                          (FUSED_ACTION_BF16_WM, 0.0)],
                          ids=["one_reward_head", "pessimistic_reward_heads", "unpadded_inputs",
                               "split_first_layer", "unstacked", "unstacked_reward_heads",
-                              "bf16_activations"])
+                              "bf16_activations", "fused_action_rows_reward_heads",
+                              "fused_action_rows_bf16"])
 def test_folded_fast_path_equals_public_methods(wm, pessimism):
     """The shared-input folding computes the same functions as WorldModel's methods, with
     the paper's single reward head, with a pessimistic ensemble of heads, with unpadded
     network inputs (the others are padded, the default), with split first layers and with
     every planner network on its own (one head, and the pessimistic ensemble; the others
-    stack them, the default), and with bf16 activations (to bf16's rounding)."""
+    stack them, the default), with bf16 activations (to bf16's rounding), and with the
+    stacked first layers' action rows as multiply-adds (``fuse_action_rows``)."""
     from seqwm_jax.folding import folded_model, generic_model
     from seqwm_jax.planner import _actor_rollouts, _broadcast, _sequence_values
 
@@ -405,6 +414,40 @@ def test_bf16_planner_casts_weights_outside_its_loops(wm):
     jaxpr = jax.make_jaxpr(lambda t, s, o, k: plan(wm, CFG, t, s, o, k, 0.99))(
         team, st, jnp.zeros((2, 6)), jax.random.key(0))
     assert _weights_cast_in_loops(jaxpr) == []
+
+
+def _feature_joins(closed_jaxpr, widths: set[int]) -> int:
+    """How many ``concatenate`` or ``pad`` ops, anywhere in the program (loop bodies and
+    calls included), write rows of features ``(rows, width)`` with a width in ``widths`` (the
+    message trajectories, ``(H+1, n, d_z + A)``, are not rows)."""
+    from jax.extend.core import jaxprs_in_params
+
+    def count(jaxpr):
+        n = 0
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name in ("concatenate", "pad"):
+                shape = eqn.outvars[0].aval.shape
+                n += len(shape) == 2 and shape[-1] in widths
+            n += sum(count(sub) for sub in jaxprs_in_params(eqn.params))
+        return n
+
+    return count(closed_jaxpr.jaxpr)
+
+
+def test_fused_action_rows_join_no_sample_inputs():
+    """With ``fuse_action_rows`` no per-sample ``[z, a]`` (nor ``a`` alone) is concatenated or
+    padded for the stacked networks' first layers, in the model steps and the critic alike:
+    the action's rows are multiply-adds, so no such array is written between kernels. The
+    default joins them (at the widths of WM's inputs: [z, a] 18, padded 24; a padded 8)."""
+    widths = {18, 24, 8}
+    fused = dataclasses.replace(WM, cfg=dataclasses.replace(WM.cfg, fuse_action_rows=True))
+
+    def joins(wm):
+        jaxpr = jax.make_jaxpr(lambda t, s, o, k: plan(wm, CFG, t, s, o, k, 0.99))(
+            make_team(wm), init_planner_state(wm, CFG), jnp.zeros((2, 6)), jax.random.key(0))
+        return _feature_joins(jaxpr, widths)
+
+    assert joins(WM) >= 3 and joins(fused) == 0, (joins(WM), joins(fused))
 
 
 def test_traces_once():
