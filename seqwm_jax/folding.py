@@ -227,7 +227,7 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     ``a``'s rows by ``networks.rank_update`` (at ``h = 0``, no matmul at all), so no
     per-sample ``[z, a]`` is joined."""
     one_head = wm.cfg.num_reward_heads == 1
-    multiple, norm, dtype = wm.cfg.input_pad_multiple, wm.cfg.layer_norm, wm.activation_dtype
+    norm, dtype = wm.cfg.layer_norm, wm.activation_dtype
 
     def stack(d, r, axis):  # the dynamics' leaf and the reward heads' on a member axis
         r = jnp.expand_dims(r, axis) if one_head else r
@@ -251,22 +251,35 @@ def _stacked_steps(wm: WorldModel, p: Params, dyn: _FoldedLayer, rew: _FoldedLay
     bias0 = cast(stack(dyn.bias0, rew.bias0, 0), dtype)           # (M, w), outside the loops
     ctx = {"stacked": stack(dyn.bias, rew.bias, 1)}               # (H+1, M, w)
 
-    def run(kernel, bias, x, side=None):
+    def run(first, bias, *parts):
+        kernel, inputs = first
+        x, side = inputs(*parts)
         h = stacked_hidden(layers, kernel, bias, x, norm, dtype, wm.hidden_activation, side)
         z_next = out.apply({"params": out_params}, h[0])
         heads = member_dense(rew_tree["Dense_0"], h[1:])          # (R, N, bins)
         return z_next, wm.score_reward_heads(heads, pessimism)
 
-    if wm.cfg.fuse_action_rows:  # z through the matmul, a as multiply-adds (rank_update)
-        d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
-        kernel_z = cast(side_by_side(stack(dyn.rows_za, rew.rows_za, 0)[..., :d_z, :]), dtype)
-        rows_a = side_by_side(stack(dyn.rows_a, rew.rows_a, 0)[..., :a_dim, :])
-        return (ctx, lambda a: run(None, bias0, None, (a, rows_a)),
-                lambda c, z, a: run(kernel_z, c["stacked"], z, (a, rows_a)))
-    kernel_za = cast(side_by_side(stack(dyn.rows_za, rew.rows_za, 0)), dtype)
-    kernel_a = cast(side_by_side(stack(dyn.rows_a, rew.rows_a, 0)), dtype)
-    return (ctx, lambda a: run(kernel_a, bias0, pad_features(a, multiple)),
-            lambda c, z, a: run(kernel_za, c["stacked"], pad_features(concat(z, a), multiple)))
+    first_za = _sample_inputs(wm, stack(dyn.rows_za, rew.rows_za, 0), wm.cfg.latent_dim)
+    first_a = _sample_inputs(wm, stack(dyn.rows_a, rew.rows_a, 0), 0)
+    return (ctx, lambda a: run(first_a, bias0, a),
+            lambda c, z, a: run(first_za, c["stacked"], z, a))
+
+
+def _sample_inputs(wm: WorldModel, rows: jax.Array, d_lead: int) -> tuple[Any, Any]:
+    """How a sample's ``(z, a)`` (``a`` alone where ``d_lead`` is 0) meets a stacked first
+    layer whose per-sample rows ``rows (M, in, w)`` are ``d_lead`` latent rows, then the
+    action's, zero-padded: ``(kernel (in, M·w) or None, inputs)``, ``inputs(*parts) -> (x,
+    side)`` for ``networks.stacked_hidden``. By default the parts are joined and padded for
+    one matmul; with ``WorldModelConfig.fuse_action_rows`` the kernel holds the latent rows
+    only and the action comes in as multiply-adds (``side``), so nothing is joined."""
+    dtype = wm.activation_dtype
+    if wm.cfg.fuse_action_rows:
+        rows_a = side_by_side(rows[..., d_lead: d_lead + wm.spec.action_size, :])
+        kernel = cast(side_by_side(rows[..., :d_lead, :]), dtype) if d_lead else None
+        return kernel, lambda *parts: (parts[0] if d_lead else None, (parts[-1], rows_a))
+    multiple = wm.cfg.input_pad_multiple
+    return (cast(side_by_side(rows), dtype),
+            lambda *parts: (pad_features(concat(*parts), multiple), None))
 
 
 def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
@@ -277,21 +290,14 @@ def _stacked_critic(wm: WorldModel, critic: Params, crit: _FoldedLayer) -> Any:
     tree = hidden_weights_in(dtype, members(critic))
     layers = [tree[n] for n in hidden_names(tree)]
     bias = cast(crit.bias[0], dtype)
-    if wm.cfg.fuse_action_rows:  # as in _stacked_steps
-        d_z, a_dim = wm.cfg.latent_dim, wm.spec.action_size
-        kernel_z = cast(side_by_side(crit.rows_za[..., :d_z, :]), dtype)
-        rows_a = side_by_side(crit.rows_za[..., d_z: d_z + a_dim, :])
+    kernel, inputs = _sample_inputs(wm, crit.rows_za, wm.cfg.latent_dim)
 
-        def hidden(z, a):
-            return stacked_hidden(layers, kernel_z, bias, z, norm, dtype, act, (a, rows_a))
-    else:
-        kernel, multiple = cast(side_by_side(crit.rows_za), dtype), wm.cfg.input_pad_multiple
+    def q_logits(z, a):
+        x, side = inputs(z, a)
+        h = stacked_hidden(layers, kernel, bias, x, norm, dtype, act, side)
+        return member_dense(tree["Dense_0"], h)
 
-        def hidden(z, a):
-            x = pad_features(concat(z, a), multiple)
-            return stacked_hidden(layers, kernel, bias, x, norm, dtype, act)
-
-    return lambda z, a: member_dense(tree["Dense_0"], hidden(z, a))
+    return q_logits
 
 
 def agent_model(wm: Any, p: Params, obs: jax.Array, e: jax.Array,

@@ -329,7 +329,7 @@ def stacked_hidden(layers: Sequence[dict], first_kernel: jax.Array | None,
     batch = (x if x is not None else side[0]).shape[:-1]
     h = 0.0 if x is None else cast(x, dtype) @ cast(first_kernel, dtype)
     if side is not None:
-        h = cast(rank_update(*side) + h, dtype or jnp.float32)
+        h = cast(rank_update(*side) + h, dtype)   # float32 sums, in the layer's dtype
     h = jnp.moveaxis(h.reshape(*batch, m, w) + cast(first_bias, dtype), -2, 0)
 
     def normalise(params, h):
