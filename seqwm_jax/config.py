@@ -134,15 +134,18 @@ class WorldModelConfig:
     Training's update is unchanged. A saved config.json
     from before this field existed loads as False."""
 
-    fuse_action_rows: bool = False
-    """With ``stack_planner_networks``, the planner's stacked first layers read the latent
-    as a matmul and add the A action columns' kernel rows as A multiply-adds
-    (``networks.rank_update``), which XLA can fuse into the LayerNorm kernel that follows,
-    instead of one matmul over the padded ``[z, a]``: that concatenation is written out and
-    read back in every horizon step (41 of the 686 GB a 1,024-team bf16 step moves, 82 of
-    the float32 step's 1,388; docs/PERFORMANCE.md, "Forty-fourth session"). The same function
-    and parameters, to float rounding. Not yet timed on a GPU, so off; meant for small action
-    sizes (the quadrupeds' 3), as it costs A multiply-adds per hidden unit."""
+    fuse_action_rows: bool = True
+    """How the planner's stacked first layers (``stack_planner_networks``) read a sample's
+    action: the latent as a matmul, the A action columns' kernel rows added as A
+    multiply-adds (``networks.rank_update``) that XLA fuses into the LayerNorm kernel that
+    follows; False: one matmul over the padded ``[z, a]``, a concatenation written out and
+    read back in every horizon step. The same function and parameters, to float rounding.
+    Timed (H100): 1,024 teams 736.4 -> 689.3 ms in float32 (1,388 -> 1,251 GB moved), 384.1
+    -> 371.3 ms with bf16 activations; training's collection 1,360 -> 1,443 env steps/s
+    (docs/PERFORMANCE.md, "Forty-fifth session"). Meant for small action sizes (the
+    quadrupeds' 3): it costs A multiply-adds per hidden unit. No effect with
+    ``stack_planner_networks=False``, whose networks run their own modules. A saved
+    config.json from before this field existed loads as False."""
 
     activation_dtype: ActivationDtype = "float32"
     """The dtype of the hidden layers' activations, in training and planning alike.
@@ -173,9 +176,6 @@ class WorldModelConfig:
         _one_of(self, "layer_norm", ("fast", "two_pass"))
         _one_of(self, "activation_dtype", ("float32", "bfloat16"))
         _one_of(self, "mish", ("tanh_softplus", "rational"))
-        if self.fuse_action_rows and not self.stack_planner_networks:
-            raise ValueError("WorldModelConfig.fuse_action_rows needs stack_planner_networks "
-                             "(it changes the stacked networks' first layers only)")
         if self.latent_dim % self.simnorm_dim:
             raise ValueError(
                 f"WorldModelConfig.latent_dim ({self.latent_dim}) must be a multiple of "

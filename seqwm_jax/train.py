@@ -370,7 +370,8 @@ def config_to_json(cfg: Config) -> dict[str, Any]:
 # trained with the value given here (its checkpoint's shapes, its LayerNorm's and planner's
 # rounding), not today's default.
 _SAVED_BEFORE = {"model": {"input_pad_multiple": 1, "layer_norm": "fast",
-                           "stack_planner_networks": False, "mish": "tanh_softplus"}}
+                           "stack_planner_networks": False, "mish": "tanh_softplus",
+                           "fuse_action_rows": False}}
 
 
 def config_from_json(blob: dict[str, Any]) -> Config:

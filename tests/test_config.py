@@ -21,8 +21,6 @@ from seqwm_jax.config import Config, TrainConfig, env_overrides, preset
     ({"model.activation_dtype": "float16"}, "WorldModelConfig.activation_dtype"),
     ({"planner.reward_pessimism": -1.0}, "PlannerConfig.reward_pessimism"),
     ({"planner.reward_pessimism": 1.0}, "WorldModelConfig.num_reward_heads"),  # needs 2+ heads
-    ({"model.fuse_action_rows": True, "model.stack_planner_networks": False},
-     "WorldModelConfig.fuse_action_rows"),  # changes the stacked networks only
 ])
 def test_bad_option_names_the_field(override, named):
     with pytest.raises(ValueError, match=named.replace(".", r"\.")):
@@ -50,9 +48,10 @@ def test_valid_overrides_land_in_a_new_frozen_config():
 
 def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
     """A run saved before ``input_pad_multiple`` (``layer_norm``, ``stack_planner_networks``,
-    ``mish``) existed trained unpadded networks (flax's LayerNorm, unstacked planner networks,
-    ``jax.nn.mish``), so loading its config.json gives 1 ('fast', False, 'tanh_softplus'), not
-    today's default; a saved value is kept."""
+    ``mish``, ``fuse_action_rows``) existed trained unpadded networks (flax's LayerNorm,
+    unstacked planner networks, ``jax.nn.mish``, joined ``[z, a]``), so loading its config.json
+    gives 1 ('fast', False, 'tanh_softplus', False), not today's default; a saved value is
+    kept."""
     from seqwm_jax.train import config_from_json, config_to_json
 
     saved = config_to_json(preset("smoke"))
@@ -69,3 +68,6 @@ def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
     del saved["model"]["mish"]
     assert preset("smoke").model.mish == "rational"
     assert config_from_json(saved).model.mish == "tanh_softplus"
+    del saved["model"]["fuse_action_rows"]
+    assert preset("smoke").model.fuse_action_rows
+    assert not config_from_json(saved).model.fuse_action_rows

@@ -314,29 +314,31 @@ UNSTACKED_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
 # Hidden activations in bf16: the fold and the stacking round differently, so to bf16's
 # precision (8 bits of mantissa) only.
 BF16_WM = WorldModel(dataclasses.replace(WM.cfg, activation_dtype="bfloat16"), WM.spec)
-# The stacked first layers with the action's rows as multiply-adds, not in the matmul.
-FUSED_ACTION_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
-                                                          fuse_action_rows=True), WM.spec)
-FUSED_ACTION_BF16_WM = WorldModel(dataclasses.replace(BF16_WM.cfg, fuse_action_rows=True),
-                                  WM.spec)
+# The stacked first layers with one matmul over the joined [z, a] (the others add the
+# action's rows as multiply-adds, the default).
+JOINED_ACTION_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
+                                                           fuse_action_rows=False), WM.spec)
+JOINED_ACTION_BF16_WM = WorldModel(dataclasses.replace(BF16_WM.cfg, fuse_action_rows=False),
+                                   WM.spec)
 
 
 @pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5), (UNPADDED_WM, 0.0),
                                           (SPLIT_WM, 0.0), (UNSTACKED_WM, 0.0),
                                           (UNSTACKED_ENSEMBLE_WM, 1.5), (BF16_WM, 0.0),
-                                          (FUSED_ACTION_ENSEMBLE_WM, 1.5),
-                                          (FUSED_ACTION_BF16_WM, 0.0)],
+                                          (JOINED_ACTION_ENSEMBLE_WM, 1.5),
+                                          (JOINED_ACTION_BF16_WM, 0.0)],
                          ids=["one_reward_head", "pessimistic_reward_heads", "unpadded_inputs",
                               "split_first_layer", "unstacked", "unstacked_reward_heads",
-                              "bf16_activations", "fused_action_rows_reward_heads",
-                              "fused_action_rows_bf16"])
+                              "bf16_activations", "joined_action_rows_reward_heads",
+                              "joined_action_rows_bf16"])
 def test_folded_fast_path_equals_public_methods(wm, pessimism):
     """The shared-input folding computes the same functions as WorldModel's methods, with
     the paper's single reward head, with a pessimistic ensemble of heads, with unpadded
     network inputs (the others are padded, the default), with split first layers and with
     every planner network on its own (one head, and the pessimistic ensemble; the others
     stack them, the default), with bf16 activations (to bf16's rounding), and with the
-    stacked first layers' action rows as multiply-adds (``fuse_action_rows``)."""
+    stacked first layers' action rows in one matmul over the joined ``[z, a]`` (the others
+    add them as multiply-adds, ``fuse_action_rows``, the default)."""
     from seqwm_jax.folding import folded_model, generic_model
     from seqwm_jax.planner import _actor_rollouts, _broadcast, _sequence_values
 
@@ -435,19 +437,20 @@ def _feature_joins(closed_jaxpr, widths: set[int]) -> int:
 
 
 def test_fused_action_rows_join_no_sample_inputs():
-    """With ``fuse_action_rows`` no per-sample ``[z, a]`` (nor ``a`` alone) is concatenated or
-    padded for the stacked networks' first layers, in the model steps and the critic alike:
-    the action's rows are multiply-adds, so no such array is written between kernels. The
-    default joins them (at the widths of WM's inputs: [z, a] 18, padded 24; a padded 8)."""
+    """With ``fuse_action_rows`` (the default) no per-sample ``[z, a]`` (nor ``a`` alone) is
+    concatenated or padded for the stacked networks' first layers, in the model steps and
+    the critic alike: the action's rows are multiply-adds, so no such array is written
+    between kernels. Without it they are joined (at the widths of WM's inputs: [z, a] 18,
+    padded 24; a padded 8)."""
     widths = {18, 24, 8}
-    fused = dataclasses.replace(WM, cfg=dataclasses.replace(WM.cfg, fuse_action_rows=True))
+    joined = dataclasses.replace(WM, cfg=dataclasses.replace(WM.cfg, fuse_action_rows=False))
 
     def joins(wm):
         jaxpr = jax.make_jaxpr(lambda t, s, o, k: plan(wm, CFG, t, s, o, k, 0.99))(
             make_team(wm), init_planner_state(wm, CFG), jnp.zeros((2, 6)), jax.random.key(0))
         return _feature_joins(jaxpr, widths)
 
-    assert joins(WM) >= 3 and joins(fused) == 0, (joins(WM), joins(fused))
+    assert joins(joined) >= 3 and joins(WM) == 0, (joins(joined), joins(WM))
 
 
 def test_traces_once():

@@ -20,7 +20,8 @@ from seqwm_jax.train import PRETRAIN, SEED, Trainer, train
 # By 3,200 steps every seed is at success >= 0.75 (24 seed-runs: root seeds 0-2, both Mish
 # forms, with and without the suite's XLA flags; 21 at 1.0), its return -3.7 to 17.1 against
 # a random team's -20.9 (forty-fourth session); at 2,400 seed 0 sat on the edge with the
-# 64-sample planner (0.25-0.62 success under jax 0.10.1 and 0.10.2).
+# 64-sample planner (0.25-0.62 success under jax 0.10.1 and 0.10.2). Under the fused action
+# rows (forty-fifth session) 10 more: success >= 0.875, returns 3.4 to 16.7.
 TOTAL = 3_200
 # A learned seed's return clears a random team's by this much: the lowest of the 24 above,
 # -3.7 (success 0.75), is 17 above; +20 failed 2 of the 24 (-3.7 and -1.9, success 0.75 and
