@@ -269,9 +269,10 @@ def _sample_inputs(wm: WorldModel, rows: jax.Array, d_lead: int) -> tuple[Any, A
     """How a sample's ``(z, a)`` (``a`` alone where ``d_lead`` is 0) meets a stacked first
     layer whose per-sample rows ``rows (M, in, w)`` are ``d_lead`` latent rows, then the
     action's, zero-padded: ``(kernel (in, M·w) or None, inputs)``, ``inputs(*parts) -> (x,
-    side)`` for ``networks.stacked_hidden``. By default the parts are joined and padded for
-    one matmul; with ``WorldModelConfig.fuse_action_rows`` the kernel holds the latent rows
-    only and the action comes in as multiply-adds (``side``), so nothing is joined."""
+    side)`` for ``networks.stacked_hidden``. With ``WorldModelConfig.fuse_action_rows`` (the
+    default) the kernel holds the latent rows only and the action comes in as multiply-adds
+    (``side``), so nothing is joined; without it the parts are joined and padded for one
+    matmul."""
     dtype = wm.activation_dtype
     if wm.cfg.fuse_action_rows:
         rows_a = side_by_side(rows[..., d_lead: d_lead + wm.spec.action_size, :])
