@@ -320,17 +320,20 @@ JOINED_ACTION_ENSEMBLE_WM = WorldModel(dataclasses.replace(ENSEMBLE_WM.cfg,
                                                            fuse_action_rows=False), WM.spec)
 JOINED_ACTION_BF16_WM = WorldModel(dataclasses.replace(BF16_WM.cfg, fuse_action_rows=False),
                                    WM.spec)
+# A hand's action width (20 columns: 20 multiply-adds per hidden unit, unrolled).
+WIDE_ACTION_WM = WorldModel(WM.cfg, EnvSpec(2, 6, 20, 100))
 
 
 @pytest.mark.parametrize("wm,pessimism", [(WM, 0.0), (ENSEMBLE_WM, 1.5), (UNPADDED_WM, 0.0),
                                           (SPLIT_WM, 0.0), (UNSTACKED_WM, 0.0),
                                           (UNSTACKED_ENSEMBLE_WM, 1.5), (BF16_WM, 0.0),
                                           (JOINED_ACTION_ENSEMBLE_WM, 1.5),
-                                          (JOINED_ACTION_BF16_WM, 0.0)],
+                                          (JOINED_ACTION_BF16_WM, 0.0),
+                                          (WIDE_ACTION_WM, 0.0)],
                          ids=["one_reward_head", "pessimistic_reward_heads", "unpadded_inputs",
                               "split_first_layer", "unstacked", "unstacked_reward_heads",
                               "bf16_activations", "joined_action_rows_reward_heads",
-                              "joined_action_rows_bf16"])
+                              "joined_action_rows_bf16", "wide_actions"])
 def test_folded_fast_path_equals_public_methods(wm, pessimism):
     """The shared-input folding computes the same functions as WorldModel's methods, with
     the paper's single reward head, with a pessimistic ensemble of heads, with unpadded
@@ -338,7 +341,8 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
     every planner network on its own (one head, and the pessimistic ensemble; the others
     stack them, the default), with bf16 activations (to bf16's rounding), and with the
     stacked first layers' action rows in one matmul over the joined ``[z, a]`` (the others
-    add them as multiply-adds, ``fuse_action_rows``, the default)."""
+    add them as multiply-adds, ``fuse_action_rows``, the default), and with a hand's 20
+    action columns."""
     from seqwm_jax.folding import folded_model, generic_model
     from seqwm_jax.planner import _actor_rollouts, _broadcast, _sequence_values
 
@@ -346,7 +350,8 @@ def test_folded_fast_path_equals_public_methods(wm, pessimism):
     p = jax.tree.map(lambda x: x[1], make_team(wm))
     obs = jax.random.normal(jax.random.key(8), (6,))
     e = jax.random.uniform(jax.random.key(9), (H + 1, d_m))
-    acts = jax.random.uniform(jax.random.key(10), (16, H, A), minval=-1, maxval=1)
+    acts = jax.random.uniform(jax.random.key(10), (16, H, wm.spec.action_size), minval=-1,
+                              maxval=1)
     k = jax.random.key(11)
 
     @jax.jit
