@@ -142,8 +142,9 @@ class WorldModelConfig:
     read back in every horizon step. The same function and parameters, to float rounding.
     Timed (H100): 1,024 teams 736.4 -> 689.3 ms in float32 (1,388 -> 1,251 GB moved), 384.1
     -> 371.3 ms with bf16 activations; training's collection 1,360 -> 1,443 env steps/s
-    (docs/PERFORMANCE.md, "Forty-fifth session"). Meant for small action sizes (the
-    quadrupeds' 3): it costs A multiply-adds per hidden unit. No effect with
+    (docs/PERFORMANCE.md, "Forty-fifth session"). It costs A multiply-adds per hidden unit,
+    counted still ahead for the hands' 26 (docs/DECISIONS.md; timed for the quadrupeds' 3
+    only). No effect with
     ``stack_planner_networks=False``, whose networks run their own modules. A saved
     config.json from before this field existed loads as False."""
 
