@@ -144,9 +144,8 @@ class WorldModelConfig:
     -> 371.3 ms with bf16 activations; training's collection 1,360 -> 1,443 env steps/s
     (docs/PERFORMANCE.md, "Forty-fifth session"). It costs A multiply-adds per hidden unit,
     counted still ahead for the hands' 26 (docs/DECISIONS.md; timed for the quadrupeds' 3
-    only). No effect with
-    ``stack_planner_networks=False``, whose networks run their own modules. A saved
-    config.json from before this field existed loads as False."""
+    only). No effect with ``stack_planner_networks=False``, whose networks run their own
+    modules. A saved config.json from before this field existed loads as False."""
 
     activation_dtype: ActivationDtype = "float32"
     """The dtype of the hidden layers' activations, in training and planning alike.

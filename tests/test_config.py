@@ -56,18 +56,11 @@ def test_a_saved_config_keeps_the_shapes_it_was_trained_with():
 
     saved = config_to_json(preset("smoke"))
     assert config_from_json(saved) == preset("smoke")
-    del saved["model"]["input_pad_multiple"]
-    assert preset("smoke").model.input_pad_multiple == 8
-    assert config_from_json(saved).model.input_pad_multiple == 1
-    del saved["model"]["layer_norm"]
-    assert preset("smoke").model.layer_norm == "two_pass"
-    assert config_from_json(saved).model.layer_norm == "fast"
-    del saved["model"]["stack_planner_networks"]
-    assert preset("smoke").model.stack_planner_networks
-    assert not config_from_json(saved).model.stack_planner_networks
-    del saved["model"]["mish"]
-    assert preset("smoke").model.mish == "rational"
-    assert config_from_json(saved).model.mish == "tanh_softplus"
-    del saved["model"]["fuse_action_rows"]
-    assert preset("smoke").model.fuse_action_rows
-    assert not config_from_json(saved).model.fuse_action_rows
+    for field, today, saved_before in (("input_pad_multiple", 8, 1),
+                                       ("layer_norm", "two_pass", "fast"),
+                                       ("stack_planner_networks", True, False),
+                                       ("mish", "rational", "tanh_softplus"),
+                                       ("fuse_action_rows", True, False)):
+        del saved["model"][field]
+        assert getattr(preset("smoke").model, field) == today, field
+        assert getattr(config_from_json(saved).model, field) == saved_before, field
