@@ -107,6 +107,13 @@ JOBS = {
                             options=("--train.seed-steps", "38400"),
                             script=("experiments.scripted_seeding", "--scripted-fraction",
                                     "0.5", "--")),
+    # Gate with 3 robots, half of its 128 envs seeding one 200-step episode each with the
+    # scripted queue: where the smoke preset separates the modes (SeqWM 0.77 against DecWM
+    # 0.37 over 8 seeds per mode, p = 0.0002; 29th and 35th sessions), at the default preset.
+    **{name: Job("gate", 1_000_000, message_mode=mode,
+                 options=("--env-options", "n_agents=3", "--train.seed-steps", "25600"),
+                 script=("experiments.scripted_seeding", "--scripted-fraction", "0.5", "--"))
+       for name, mode in (("gate3_scriptseed", "seq"), ("gate3_dec_scriptseed", "dec"))},
 }
 
 COMMON = ("--train.buffer-size", "300000", "--train.eval-every", "40960",

@@ -59,6 +59,17 @@ def test_a_job_can_train_through_another_script(tmp_path):
     assert cmd.index("--") < cmd.index("--resume")  # the resumed run is seeded the same way
 
 
+
+def test_the_gate3_arms_differ_only_in_their_message_mode(tmp_path):
+    seq, _ = job_command("gate3_scriptseed", JOBS["gate3_scriptseed"], str(tmp_path), 300)
+    dec, _ = job_command("gate3_dec_scriptseed", JOBS["gate3_dec_scriptseed"], str(tmp_path), 300)
+    assert seq[seq.index("--env-options") + 1] == "n_agents=3"
+    assert seq[seq.index("--train.seed-steps") + 1] == "25600"  # one 200-step episode per env
+    mode = seq.index("--model.message-mode") + 1
+    assert (seq[mode], dec[mode]) == ("seq", "dec")
+    differ = [i for i, (a, b) in enumerate(zip(seq, dec)) if a != b]
+    assert len(seq) == len(dec) and all(i == mode or "gate3" in seq[i] for i in differ), differ
+
 def test_pack_returns_the_curves_but_neither_checkpoints_nor_the_compile_cache(tmp_path):
     root = os.path.join(str(tmp_path), "gpu")
     run_dir = _run(root, "shepherd", "20261215-100000", 10_240)
