@@ -27,6 +27,8 @@ import json
 import os
 from collections.abc import Sequence
 
+from seqwm_jax.logger import save_figure
+
 PAPER_ETA, PAPER_TIME_SAVED, PAPER_RETURN_LOST = 0.5, 0.573, 0.059  # App. C.2, BottleCap
 
 
@@ -115,7 +117,7 @@ def figure(curves: dict[str, list[dict]], out: str, bench: dict | None = None) -
                  + "the KL early stop against planning without it (same team, same episodes)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    fig.savefig(out, dpi=100, bbox_inches="tight")  # the legend sits below the axes
+    save_figure(fig, out, dpi=100, bbox_inches="tight")  # the legend sits below the axes
     plt.close(fig)
 
 

@@ -33,6 +33,7 @@ from mujoco.egl import GLContext
 import envs_mjx
 from envs_mjx.pushbox import ARENA_X, ARENA_Y, BOX_HALF
 from seqwm_jax.config import Config, env_overrides
+from seqwm_jax.logger import save_figure
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after selecting the headless backend)
@@ -174,7 +175,7 @@ def save_strip(path: str, images, steps, ep, meta) -> None:
     show_frames(np.atleast_1d(axes), images, steps, ep, meta["dt"])
     fig.suptitle(run_label(meta), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    save_figure(fig, path, dpi=150)
     plt.close(fig)
 
 
@@ -219,7 +220,7 @@ def save_fig4(path: str, env, ep, meta, images, steps) -> None:
                       for k in (1, 2, 3)]
     plot_velocities(axes, tracks, colors, steps, meta["dt"])
     fig.suptitle(run_label(meta), fontsize=11)
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)
 
 

@@ -31,7 +31,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from seqwm_jax.logger import read_csv
+from seqwm_jax.logger import read_csv, save_figure
 
 Runs = list[list[dict[str, float]]]  # per seed, its evaluation rows
 
@@ -237,7 +237,7 @@ def _save(fig, path: str) -> None:
     import matplotlib.pyplot as plt
 
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
 
 

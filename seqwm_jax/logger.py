@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import gzip
+import io
 import math
 import os
 import sys
@@ -66,6 +67,22 @@ def _last_time_s(metrics_csv: str) -> float:
     return rows[-1].get("time_s", 0.0) if rows else 0.0
 
 
+def save_figure(fig, path: str, **savefig_kwargs) -> None:
+    """Writes matplotlib ``fig`` to ``path`` as a PNG of at most 256 colours.
+
+    The plots' lines, bands and text look the same at about a third of the bytes, and the
+    project's figures travel with every GPU call (64 MiB for the whole checkout).
+    """
+    from PIL import Image  # matplotlib's own dependency
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", **savefig_kwargs)
+    buf.seek(0)
+    with Image.open(buf) as image:
+        image.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(
+            path, format="PNG", optimize=True)
+
+
 def plot_learning_curve(eval_csv: str, out_png: str, title: str = "") -> None:
     """Success rate and return vs env steps from ``eval.csv``."""
     import matplotlib
@@ -85,7 +102,7 @@ def plot_learning_curve(eval_csv: str, out_png: str, title: str = "") -> None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(out_png, dpi=100)
+    save_figure(fig, out_png, dpi=100)
     plt.close(fig)
 
 

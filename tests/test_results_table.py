@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from experiments import results_table as rt
 
@@ -134,7 +135,9 @@ def test_compare_figure_draws_the_arms_and_refuses_unaligned_seeds(results, tmp_
     groups = rt.load_groups(results)
     path = str(tmp_path / "figs" / "a_vs_b.png")
     rt.compare_figure(groups, [("a", ["task_card"]), ("b", ["other"])], path)
-    assert os.path.getsize(path) > 0
+    with Image.open(path) as image:  # saved with a palette (seqwm_jax.logger.save_figure)
+        assert image.format == "PNG" and image.mode == "P" and image.size == (900, 600)
+        assert len(image.getcolors(256)) > 8  # the curves' colours and grey lines survive
     with pytest.raises(ValueError, match="different steps"):  # 150 against 100: not poolable
         rt.compare_figure(groups, [("a", ["task_card", "other"])], path)
     with pytest.raises(ValueError, match="no results for"):
