@@ -23,11 +23,22 @@ however, keeps the git-ignored ``runs/`` between calls. So each call of this scr
    (``experiments.planner_sweep``: the KL early stop's time and return), in the same call,
    since the next call may find another machine.
 
-The compile cache (``ROOT/.jax_cache``) is shared by the jobs and kept between calls, so a
+The compile cache (``--cache-dir``) is shared by the jobs and kept between calls, so a
 resumed job loads its compiled iteration instead of compiling it again (60-110 s on a GPU).
+A fresh machine has no cache: its first iteration and first evaluation cost ~200 s more than
+a warm one's (docs/performance_log.md, thirty-fifth session), 40% of a call's training. So
+``--cache-out`` also writes the cache to ``OUT/jax_cache.<k>.tar`` (each at most 15 MiB,
+what a call returns per file; the largest entries first, the slowest programs to compile),
+tagged with the card it was compiled for, and ``--cache-in TAR ...`` of a later call unpacks
+the tars of the same card before the jobs start. JAX keys every entry by its program, the
+card, the jax version, the flags and the cache's own absolute path (it puts XLA's autotune
+cache inside and hashes the compile options that name it), so the cache lives at a path
+outside the checkout, ``~/.cache/seqwm_jax/xla``, and a tar of another code's programs only
+misses. A job whose programs came from a carried cache starts its clock that much earlier
+than a fresh machine's would: say so where its wall-clock is reported.
 
     python -m experiments.campaign --budget-s 540 --jobs gate shepherd [--rollout shepherd]
-        [--sweep shepherd --sweep-kl none 0.5 2 5]
+        [--sweep shepherd --sweep-kl none 0.5 2 5] [--cache-out] [--cache-in runs/carry/*.tar]
         [--root runs/gpu] [--out $OUT] [--preset default] [--dry-run]
 
 Each job is the default preset with a 300k-transition buffer per seed (``JOBS`` below); the
@@ -38,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import io
 import os
 import subprocess
 import sys
@@ -169,15 +181,104 @@ def pack(root: str, out_path: str) -> int:
     return len(files)
 
 
-def _gpu_env(root: str) -> dict[str, str]:
+CACHE_PART_BYTES = 15 * 2**20
+"""The most one ``jax_cache.<k>.tar`` holds: a call returns files of at most 16 MiB."""
+
+
+def device_name() -> str:
+    """The first GPU's name as nvidia-smi gives it (e.g. "NVIDIA H200"), "cpu" without one: the
+    card a compile-cache tar was built for."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "cpu"
+    return out.strip().splitlines()[0].strip() if out.strip() else "cpu"
+
+
+def _cache_parts(paths: Sequence[str], max_bytes: int, part_bytes: int) -> list[list[str]]:
+    """``paths`` taken largest first while their total fits ``max_bytes``, packed first-fit
+    into parts of at most ``part_bytes`` each."""
+    parts: list[list[str]] = []
+    sizes: list[int] = []
+    for path in sorted(paths, key=os.path.getsize, reverse=True):
+        size = os.path.getsize(path)
+        if sum(sizes) + size > max_bytes or size > part_bytes:
+            continue
+        fit = next((k for k, used in enumerate(sizes) if used + size <= part_bytes), None)
+        if fit is None:
+            parts.append([])
+            sizes.append(0)
+            fit = len(parts) - 1
+        parts[fit].append(path)
+        sizes[fit] += size
+    return parts
+
+
+def save_compile_cache(cache_dir: str, out_dir: str, device: str, max_bytes: int,
+                       part_bytes: int = CACHE_PART_BYTES) -> list[str]:
+    """Writes the files of JAX's cache in ``cache_dir`` (its entries, and XLA's autotune
+    cache under it on a GPU), largest first up to ``max_bytes`` in all, to
+    ``out_dir/jax_cache.<k>.tar`` (uncompressed: JAX compresses each entry), each with a
+    ``DEVICE`` member naming ``device``; returns the tars written."""
+    entries = [f for f in glob.glob(os.path.join(cache_dir, "**"), recursive=True)
+               if os.path.isfile(f)]
+    parts = _cache_parts(entries, max_bytes, part_bytes)
+    written = []
+    for k, part in enumerate(parts):
+        path = os.path.join(out_dir, f"jax_cache.{k}.tar")
+        with tarfile.open(path + ".tmp", "w") as tar:
+            tag = tarfile.TarInfo("DEVICE")
+            tag.size = len(device.encode())
+            tar.addfile(tag, io.BytesIO(device.encode()))
+            for entry in part:
+                tar.add(entry, arcname=os.path.relpath(entry, cache_dir))
+        os.replace(path + ".tmp", path)
+        written.append(path)
+    left_out = len(entries) - sum(len(part) for part in parts)
+    if left_out:
+        print(f"[campaign] compile cache: {left_out} of {len(entries)} files left out of "
+              f"{max_bytes / 2**20:.0f} MiB", flush=True)
+    return written
+
+
+def restore_compile_cache(tars: Sequence[str], cache_dir: str, device: str) -> int:
+    """Unpacks into ``cache_dir`` the entries of each tar built for ``device`` (others are
+    skipped, as are entries already there); returns how many it restored."""
+    os.makedirs(cache_dir, exist_ok=True)
+    restored = 0
+    for path in tars:
+        if not os.path.isfile(path):
+            print(f"[campaign] compile cache: no {path}", flush=True)
+            continue
+        with tarfile.open(path) as tar:
+            tag = tar.extractfile("DEVICE")
+            built_for = tag.read().decode() if tag is not None else "?"
+            if built_for != device:
+                print(f"[campaign] compile cache: {path} is for {built_for!r}, this card is "
+                      f"{device!r}; skipped", flush=True)
+                continue
+            for member in tar.getmembers():
+                if (member.isfile() and member.name != "DEVICE"
+                        and not os.path.exists(os.path.join(cache_dir, member.name))):
+                    tar.extract(member, cache_dir, filter="data")  # no path leaves cache_dir
+                    restored += 1
+    return restored
+
+
+CACHE_DIR = os.path.join("~", ".cache", "seqwm_jax", "xla")
+"""The jobs' compile cache: one absolute path on every machine, whatever the checkout's."""
+
+
+def _gpu_env(cache_dir: str) -> dict[str, str]:
     """The environment of every process of a call: memory on demand (several share the card)
     and the shared compile cache."""
     return dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
-                JAX_COMPILATION_CACHE_DIR=os.path.abspath(os.path.join(root, ".jax_cache")))
+                JAX_COMPILATION_CACHE_DIR=os.path.abspath(os.path.expanduser(cache_dir)))
 
 
 def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_path: str,
-             pack_every: float) -> dict[str, int]:
+             pack_every: float, cache_dir: str = CACHE_DIR) -> dict[str, int]:
     """Runs the named jobs concurrently for at most ``train_s`` seconds; their return codes."""
     procs = {}
     for name in names:
@@ -189,7 +290,7 @@ def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_p
         print(f"[campaign] {name} from {step} env steps: {' '.join(cmd)}", flush=True)
         log = open(os.path.join(root, f"{name}.log"), "a")
         procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                        env=_gpu_env(root)), log)
+                                        env=_gpu_env(cache_dir)), log)
     last_pack = time.time()
     while any(p.poll() is None for p, _ in procs.values()):
         time.sleep(2)
@@ -202,7 +303,7 @@ def run_jobs(names: Sequence[str], root: str, train_s: float, preset: str, out_p
 
 
 def after_training(names: Sequence[str], root: str, stage: str, args: Sequence[str],
-                   deadline: float) -> None:
+                   deadline: float, cache_dir: str = CACHE_DIR) -> None:
     """Runs ``python -m stage RUN_DIR *args`` on the trained run of each named job, side by
     side; any still running at ``deadline`` (a ``time.time()``) is stopped (both stages save
     what they measured as they go)."""
@@ -214,7 +315,7 @@ def after_training(names: Sequence[str], root: str, stage: str, args: Sequence[s
             continue
         cmd = [sys.executable, "-m", stage, run_dir, *args]
         print(f"[campaign] {' '.join(cmd)}", flush=True)
-        procs[name] = subprocess.Popen(cmd, env=_gpu_env(root))
+        procs[name] = subprocess.Popen(cmd, env=_gpu_env(cache_dir))
     while any(p.poll() is None for p in procs.values()) and time.time() < deadline:
         time.sleep(1)
     for name, p in procs.items():
@@ -261,6 +362,17 @@ def main(argv: Sequence[str] | None = None) -> None:
                              "(before a job's clock starts), its last iteration, evaluation "
                              "(~55 s to compile on a GPU) and checkpoint")
     parser.add_argument("--pack-every", type=float, default=45.0)
+    parser.add_argument("--cache-out", action="store_true",
+                        help="also write the compile cache to OUT/jax_cache.<k>.tar, for a "
+                             "later call's --cache-in")
+    parser.add_argument("--cache-max-mib", type=float, default=10.0,
+                        help="the most --cache-out writes (largest entries first): the "
+                             "checkout, .whl and the tars a later call carries share 64 MiB")
+    parser.add_argument("--cache-dir", default=CACHE_DIR,
+                        help="the jobs' compile cache (JAX_COMPILATION_CACHE_DIR)")
+    parser.add_argument("--cache-in", nargs="*", default=[], metavar="TAR",
+                        help="compile-cache tars of an earlier call (those of another card "
+                             "are skipped), unpacked before the jobs start")
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = parser.parse_args(argv)
     start = time.time()
@@ -276,15 +388,30 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     os.makedirs(args.root, exist_ok=True)
     out_path = os.path.join(args.out, "results.tgz")
-    codes = run_jobs(args.jobs, args.root, train_s, args.preset, out_path, args.pack_every)
+    cache_dir = os.path.abspath(os.path.expanduser(args.cache_dir))
+    device = device_name() if args.cache_in or args.cache_out else ""
+    if args.cache_in:
+        print(f"[campaign] compile cache: {restore_compile_cache(args.cache_in, cache_dir, device)}"
+              f" entries restored for {device}", flush=True)
+    codes = run_jobs(args.jobs, args.root, train_s, args.preset, out_path, args.pack_every,
+                     cache_dir)
     print(f"[campaign] return codes {codes} after {time.time() - start:.0f} s", flush=True)
     deadline = start + args.budget_s - 15.0
     if args.rollout:
         after_training(args.rollout, args.root, "experiments.rollout", ROLLOUT_ARGS,
-                       deadline - (args.sweep_s if args.sweep else 0.0))
+                       deadline - (args.sweep_s if args.sweep else 0.0), cache_dir)
     if args.sweep:
         after_training(args.sweep, args.root, "experiments.planner_sweep",
-                       sweep_args(args.sweep_kl), deadline)
+                       sweep_args(args.sweep_kl), deadline, cache_dir)
+    compiled = [f for f in glob.glob(os.path.join(cache_dir, "*-cache"))
+                if os.path.getmtime(f) >= start]  # restored entries keep their tar's times
+    print(f"[campaign] compile cache: {len(compiled)} programs compiled in this call "
+          f"({', '.join(sorted(os.path.basename(f).split('-')[0] for f in compiled))})",
+          flush=True)
+    if args.cache_out:
+        tars = save_compile_cache(cache_dir, args.out, device, int(args.cache_max_mib * 2**20))
+        print(f"[campaign] compile cache for {device}: {', '.join(tars) or 'nothing'}",
+              flush=True)
     print(f"[campaign] packed {pack(args.root, out_path)} files into {out_path} after "
           f"{time.time() - start:.0f} s", flush=True)
 

@@ -7,7 +7,14 @@ import tarfile
 
 import jax.numpy as jnp
 
-from experiments.campaign import JOBS, job_command, pack, resumable_run
+from experiments.campaign import (
+    JOBS,
+    job_command,
+    pack,
+    restore_compile_cache,
+    resumable_run,
+    save_compile_cache,
+)
 from seqwm_jax import checkpoint
 
 
@@ -67,8 +74,8 @@ def test_the_gate3_arms_differ_only_in_their_message_mode(tmp_path):
     assert seq[seq.index("--train.seed-steps") + 1] == "25600"  # one 200-step episode per env
     mode = seq.index("--model.message-mode") + 1
     assert (seq[mode], dec[mode]) == ("seq", "dec")
-    differ = [i for i, (a, b) in enumerate(zip(seq, dec)) if a != b]
-    assert len(seq) == len(dec) and all(i == mode or "gate3" in seq[i] for i in differ), differ
+    differ = [i for i, (a, b) in enumerate(zip(seq, dec, strict=True)) if a != b]
+    assert all(i == mode or "gate3" in seq[i] for i in differ), differ
 
 def test_pack_returns_the_curves_but_neither_checkpoints_nor_the_compile_cache(tmp_path):
     root = os.path.join(str(tmp_path), "gpu")
@@ -114,3 +121,31 @@ def test_a_stage_after_training_gets_the_jobs_run_and_is_stopped_at_the_deadline
     after_training(["gate", "shepherd"], root, "stage_probe", ["--kl", "none"], start + 3.0)
     assert time.time() - start < 20  # killed, not waited for
     assert open(os.path.join(run_dir, "argv.txt")).read() == f"{run_dir} --kl none"
+
+
+def _cache_file(cache_dir: str, name: str, size: int) -> str:
+    path = os.path.join(cache_dir, name)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(os.urandom(size))
+    return name
+
+
+def test_the_compile_cache_travels_in_tars_of_its_card_and_comes_back_unchanged(tmp_path):
+    cache, out, fresh = (str(tmp_path / d) for d in ("cache", "out", "fresh"))
+    os.makedirs(out)
+    iteration, evaluate, init, autotuned, huge = (_cache_file(cache, name, size) for name, size in (
+        ("jit_iteration-a-cache", 700), ("jit_evaluate-b-cache", 500), ("jit_init-c-cache", 150),
+        ("xla_gpu_per_fusion_autotune_cache_dir/fusion", 50), ("jit_huge-d-cache", 2000)))
+    tars = save_compile_cache(cache, out, "NVIDIA H200", max_bytes=1400, part_bytes=1000)
+    assert [os.path.basename(t) for t in tars] == ["jax_cache.0.tar", "jax_cache.1.tar"]
+    kept = {iteration, evaluate, init, autotuned}  # an entry larger than a tar is left out
+    assert {m for t in tars for m in tarfile.open(t).getnames()} == {"DEVICE", *kept}
+    small = save_compile_cache(cache, str(tmp_path), "NVIDIA H200", max_bytes=1000)
+    assert set(tarfile.open(*small).getnames()) == {"DEVICE", iteration, init, autotuned}
+    assert restore_compile_cache(tars, fresh, "NVIDIA H100 80GB HBM3") == 0  # another card
+    assert restore_compile_cache([*tars, str(tmp_path / "none.tar")], fresh, "NVIDIA H200") == 4
+    for name in kept:
+        with open(os.path.join(cache, name), "rb") as a, open(os.path.join(fresh, name), "rb") as b:
+            assert a.read() == b.read()
+    assert restore_compile_cache(tars, fresh, "NVIDIA H200") == 0  # entries already there kept
