@@ -365,7 +365,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--cache-out", action="store_true",
                         help="also write the compile cache to OUT/jax_cache.<k>.tar, for a "
                              "later call's --cache-in")
-    parser.add_argument("--cache-max-mib", type=float, default=10.0,
+    parser.add_argument("--cache-max-mib", type=float, default=12.0,
                         help="the most --cache-out writes (largest entries first): the "
                              "checkout, .whl and the tars a later call carries share 64 MiB")
     parser.add_argument("--cache-dir", default=CACHE_DIR,

@@ -4,12 +4,13 @@ A setting is ``<results>/<setting>/`` with the run's ``config.json`` (and any ot
 record beside it, e.g. ``scripted_seeding.json``, except a measurement of an earlier
 checkpoint than the logs end at: a resumed run keeps its 36k ``value_error_seed0.json`` beside
 108k logs) and, per seed,
-``seed<k>/eval.csv`` and the training log gzipped as ``seed<k>/metrics.csv.gz``. Every cell
-is rewritten by :func:`seqwm_jax.logger.format_cell` (integers exactly, other numbers to 7
-significant digits, about what their float32 holds), and the gzip carries no time stamp, so
-filing the same run twice gives the same bytes. ``--reformat`` rewrites the committed
-settings in place that way (logs written before ``format_cell`` carried 17 digits, twice
-the gzipped size).
+``seed<k>/eval.csv`` and the training log xz-compressed as ``seed<k>/metrics.csv.xz``. Every
+cell is rewritten by :func:`seqwm_jax.logger.format_cell` (integers exactly, other numbers to 7
+significant digits, about what their float32 holds), and xz writes no time stamp, so filing
+the same run twice gives the same bytes. ``--reformat`` rewrites the committed settings in
+place that way (logs written before ``format_cell`` carried 17 digits, twice the compressed
+size; logs filed gzipped, ``metrics.csv.gz``, become ``.xz``, 19% smaller: the results travel
+with every GPU call, whose checkout may hold 64 MiB).
 
     python -m experiments.collect RUN_DIR SETTING [--results experiments/results] [--force]
     python -m experiments.collect --reformat [--results experiments/results]
@@ -23,11 +24,15 @@ import glob
 import gzip
 import io
 import json
+import lzma
 import os
 import shutil
 from collections.abc import Sequence
 
-from seqwm_jax.logger import format_cell, read_csv
+from seqwm_jax.logger import format_cell, open_text, read_csv
+
+XZ_PRESET = 9 | lzma.PRESET_EXTREME
+"""xz's strongest preset: the logs are written once and read rarely."""
 
 
 def reformatted(text: str) -> str:
@@ -41,16 +46,17 @@ def reformatted(text: str) -> str:
 
 
 def read_text(path: str) -> str:
-    """A CSV file's text, gunzipped where ``path`` ends in ``.gz``."""
-    with (gzip.open(path, "rt", newline="") if path.endswith(".gz")
-          else open(path, newline="")) as f:
+    """A CSV file's text (plain, ``.xz`` or ``.gz``)."""
+    with open_text(path) as f:
         return f.read()
 
 
 def csv_bytes(text: str, path: str) -> bytes:
-    """``text`` reformatted, as the bytes of ``path``: gzipped without a time stamp (so the
-    same numbers give the same file) where ``path`` ends in ``.gz``."""
+    """``text`` reformatted, as the bytes of ``path``: xz- or gzip-compressed where ``path``
+    ends so, without a time stamp (the same numbers give the same file)."""
     data = reformatted(text).encode()
+    if path.endswith(".xz"):
+        return lzma.compress(data, preset=XZ_PRESET)
     if not path.endswith(".gz"):
         return data
     out = io.BytesIO()  # the header names the file, as GzipFile on an open file does
@@ -117,23 +123,25 @@ def collect(run_dir: str, setting_dir: str) -> list[str]:
         write_csv(read_text(eval_csv), os.path.join(dst, "eval.csv"))
         metrics = os.path.join(src, "metrics.csv")
         if os.path.exists(metrics):
-            write_csv(read_text(metrics), os.path.join(dst, "metrics.csv.gz"))
+            write_csv(read_text(metrics), os.path.join(dst, "metrics.csv.xz"))
         written.append(dst)
     return written
 
 
 def reformat(results: str) -> int:
-    """Rewrites every committed ``eval.csv`` and ``metrics.csv.gz`` under ``results`` in
-    place; returns how many files changed."""
+    """Rewrites every committed ``eval.csv`` and training log under ``results`` in place, a
+    gzipped ``metrics.csv.gz`` as ``metrics.csv.xz``; returns how many files changed."""
     changed = 0
     for path in sorted(glob.glob(os.path.join(results, "*", "seed*", "*.csv*"))):
         with open(path, "rb") as f:
             before = f.read()
-        text = (gzip.decompress(before) if path.endswith(".gz") else before).decode()
-        after = csv_bytes(text, path)
-        if after != before:
-            with open(path, "wb") as f:
+        target = path[:-len(".gz")] + ".xz" if path.endswith(".gz") else path
+        after = csv_bytes(read_text(path), target)
+        if target != path or after != before:
+            with open(target, "wb") as f:
                 f.write(after)
+            if target != path:
+                os.remove(path)
             changed += 1
     return changed
 

@@ -7,10 +7,11 @@ first evaluation at which the seeds' mean success reached 0.9; the figures show 
 return vs env steps and vs wall-clock, mean over seeds with the 95% band (clipped to [0, 1] for
 success). A second table compares settings on their training episodes (``metrics.csv``: the
 planner's sampled actions) finished by a common env step, which also covers runs that stopped
-before an evaluation (committed gzipped, ``metrics.csv.gz``, where they are large; either form
-is read). A third gives each seed's training-episode success over the last third of its run and
-counts the seeds that stay below 0.5 there (stuck seeds). ``--terms SETTING`` prints, per seed
-of one setting and per third of its run, the training episodes' reward terms and counters
+before an evaluation (committed compressed, ``metrics.csv.xz``, where they are large; the
+plain, ``.xz`` and older ``.gz`` forms are read). A third gives each seed's training-episode
+success over the last third of its run and counts the seeds that stay below 0.5 there (stuck
+seeds). ``--terms SETTING`` prints, per seed of one setting and per third of its run, the
+training episodes' reward terms and counters
 (``episode_terms/*``, logged since ``bacb026``): how each seed's return was made. ``--arms
 LABEL=SETTING[,SETTING...] ...`` prints arms of a comparison (seeds of several settings pooled)
 at equal env steps ``--at``: mean eval success and the seeds below 0.5; with ``--compare NAME``
@@ -38,14 +39,14 @@ Runs = list[list[dict[str, float]]]  # per seed, its evaluation rows
 
 def load_groups(results: str, csv_name: str = "eval.csv") -> dict[str, Runs]:
     """Every setting's per-seed rows of ``csv_name``, read from ``csv_name`` or, where only
-    that exists, its gzip ``csv_name.gz`` (how the large ``metrics.csv`` files are committed)."""
+    that exists, its compressed ``csv_name.xz`` or ``.gz`` (how the large ``metrics.csv``
+    files are committed)."""
     groups: dict[str, Runs] = defaultdict(list)
     for seed_dir in sorted(glob.glob(os.path.join(results, "*", "seed*"))):
         path = os.path.join(seed_dir, csv_name)
-        if not os.path.exists(path):
-            path += ".gz"
-        if os.path.exists(path):
-            groups[os.path.basename(os.path.dirname(seed_dir))].append(read_csv(path))
+        found = [p for p in (path, path + ".xz", path + ".gz") if os.path.exists(p)]
+        if found:
+            groups[os.path.basename(os.path.dirname(seed_dir))].append(read_csv(found[0]))
     return dict(groups)
 
 

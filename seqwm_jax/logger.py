@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import gzip
 import io
+import lzma
 import math
 import os
 import sys
@@ -52,10 +53,16 @@ class CsvLog:
             writer.writerow({k: format_cell(v) for k, v in row.items()})
 
 
+def open_text(path: str):
+    """``path`` opened for reading text, decompressed where it ends in ``.xz`` or ``.gz`` (the
+    committed training logs under ``experiments/results``)."""
+    opener = {".xz": lzma.open, ".gz": gzip.open}.get(os.path.splitext(path)[1])
+    return opener(path, "rt", newline="") if opener else open(path, newline="")
+
+
 def read_csv(path: str) -> list[dict[str, float]]:
-    """The rows of a numeric CSV as dicts (empty cells left out); ``*.gz`` is read as gzip
-    (the committed training logs under ``experiments/results`` are compressed)."""
-    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
+    """The rows of a numeric CSV (plain, ``.xz`` or ``.gz``) as dicts, empty cells left out."""
+    with open_text(path) as f:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
 
 

@@ -1,5 +1,6 @@
 """experiments/collect.py and the logger's output: what a committed setting holds."""
 
+import gzip
 import json
 import math
 import os
@@ -41,7 +42,7 @@ def run(tmp_path):
     return str(run_dir)
 
 
-def test_collect_files_every_seed_gzipped_with_the_values_kept(run, tmp_path):
+def test_collect_files_every_seed_compressed_with_the_values_kept(run, tmp_path):
     setting = str(tmp_path / "results" / "gate_test")
     written = collect.collect(run, setting)
     assert [os.path.basename(d) for d in written] == ["seed0", "seed1"]
@@ -59,13 +60,30 @@ def test_collect_is_byte_stable_and_reformat_leaves_collected_files_alone(run, t
     results = str(tmp_path / "results")
     setting = os.path.join(results, "gate_test")
     collect.collect(run, setting)
-    gz = os.path.join(setting, "seed0", "metrics.csv.gz")
-    with open(gz, "rb") as f:
+    xz = os.path.join(setting, "seed0", "metrics.csv.xz")
+    with open(xz, "rb") as f:
         first = f.read()
     collect.collect(run, setting)
-    with open(gz, "rb") as f:
-        assert f.read() == first  # no time stamp in the gzip
+    with open(xz, "rb") as f:
+        assert f.read() == first  # no time stamp in the xz stream
     assert collect.reformat(results) == 0
+
+
+def test_reformat_rewrites_a_gzipped_log_as_xz_with_the_same_text(run, tmp_path):
+    results = str(tmp_path / "results")
+    seed0 = os.path.join(results, "gate_test", "seed0")
+    collect.collect(run, os.path.dirname(seed0))
+    xz = os.path.join(seed0, "metrics.csv.xz")
+    with open(xz, "rb") as f:
+        filed = f.read()
+    text = collect.read_text(xz)
+    with gzip.open(os.path.join(seed0, "metrics.csv.gz"), "wt", newline="") as f:
+        f.write(text)  # how logs were filed before the xz form
+    os.remove(xz)
+    assert collect.reformat(results) == 1
+    assert sorted(os.listdir(seed0)) == ["eval.csv", "metrics.csv.xz"]
+    with open(xz, "rb") as f:
+        assert f.read() == filed
 
 
 def test_collect_leaves_out_records_of_an_earlier_checkpoint(run, tmp_path, capsys):

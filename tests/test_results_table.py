@@ -2,6 +2,7 @@
 
 import csv
 import gzip
+import lzma
 import os
 
 import numpy as np
@@ -69,10 +70,12 @@ def test_training_table_leaves_out_seeds_with_no_episode_by_the_step(results):
         {"task_card": runs}, 150)
 
 
-def test_gzipped_metrics_read_as_the_plain_csv(results):
+@pytest.mark.parametrize("compressed", [gzip.open, lzma.open])
+def test_compressed_metrics_read_as_the_plain_csv(results, compressed):
     plain = rt.load_groups(results, "metrics.csv")
     seed0 = os.path.join(results, "task_card", "seed0", "metrics.csv")
-    with open(seed0, "rb") as f, gzip.open(seed0 + ".gz", "wb") as g:
+    suffix = ".gz" if compressed is gzip.open else ".xz"
+    with open(seed0, "rb") as f, compressed(seed0 + suffix, "wb") as g:
         g.write(f.read())
     os.remove(seed0)
     assert rt.load_groups(results, "metrics.csv") == plain
