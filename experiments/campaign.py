@@ -181,6 +181,9 @@ def pack(root: str, out_path: str) -> int:
     return len(files)
 
 
+CACHE_DIR = os.path.join("~", ".cache", "seqwm_jax", "xla")
+"""The jobs' compile cache: one absolute path on every machine, whatever the checkout's."""
+
 CACHE_PART_BYTES = 15 * 2**20
 """The most one ``jax_cache.<k>.tar`` holds: a call returns files of at most 16 MiB."""
 
@@ -242,6 +245,14 @@ def save_compile_cache(cache_dir: str, out_dir: str, device: str, max_bytes: int
     return written
 
 
+def compiled_since(cache_dir: str, since: float) -> list[str]:
+    """The programs whose cache entries were written after ``since`` (a ``time.time()``):
+    those this call compiled (restored entries keep their tar's times)."""
+    return sorted(os.path.basename(f).split("-")[0]
+                  for f in glob.glob(os.path.join(cache_dir, "*-cache"))
+                  if os.path.getmtime(f) >= since)
+
+
 def restore_compile_cache(tars: Sequence[str], cache_dir: str, device: str) -> int:
     """Unpacks into ``cache_dir`` the entries of each tar built for ``device`` (others are
     skipped, as are entries already there); returns how many it restored."""
@@ -264,10 +275,6 @@ def restore_compile_cache(tars: Sequence[str], cache_dir: str, device: str) -> i
                     tar.extract(member, cache_dir, filter="data")  # no path leaves cache_dir
                     restored += 1
     return restored
-
-
-CACHE_DIR = os.path.join("~", ".cache", "seqwm_jax", "xla")
-"""The jobs' compile cache: one absolute path on every machine, whatever the checkout's."""
 
 
 def _gpu_env(cache_dir: str) -> dict[str, str]:
@@ -403,11 +410,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.sweep:
         after_training(args.sweep, args.root, "experiments.planner_sweep",
                        sweep_args(args.sweep_kl), deadline, cache_dir)
-    compiled = [f for f in glob.glob(os.path.join(cache_dir, "*-cache"))
-                if os.path.getmtime(f) >= start]  # restored entries keep their tar's times
+    compiled = compiled_since(cache_dir, start)
     print(f"[campaign] compile cache: {len(compiled)} programs compiled in this call "
-          f"({', '.join(sorted(os.path.basename(f).split('-')[0] for f in compiled))})",
-          flush=True)
+          f"({', '.join(compiled)})", flush=True)
     if args.cache_out:
         tars = save_compile_cache(cache_dir, args.out, device, int(args.cache_max_mib * 2**20))
         print(f"[campaign] compile cache for {device}: {', '.join(tars) or 'nothing'}",

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import os
 import tarfile
+import time
 
 import jax.numpy as jnp
 
 from experiments.campaign import (
     JOBS,
+    compiled_since,
     job_command,
     pack,
     restore_compile_cache,
@@ -143,9 +145,13 @@ def test_the_compile_cache_travels_in_tars_of_its_card_and_comes_back_unchanged(
     assert {m for t in tars for m in tarfile.open(t).getnames()} == {"DEVICE", *kept}
     small = save_compile_cache(cache, str(tmp_path), "NVIDIA H200", max_bytes=1000)
     assert set(tarfile.open(*small).getnames()) == {"DEVICE", iteration, init, autotuned}
+    since = time.time()
     assert restore_compile_cache(tars, fresh, "NVIDIA H100 80GB HBM3") == 0  # another card
     assert restore_compile_cache([*tars, str(tmp_path / "none.tar")], fresh, "NVIDIA H200") == 4
     for name in kept:
         with open(os.path.join(cache, name), "rb") as a, open(os.path.join(fresh, name), "rb") as b:
             assert a.read() == b.read()
     assert restore_compile_cache(tars, fresh, "NVIDIA H200") == 0  # entries already there kept
+    assert compiled_since(fresh, since) == []  # restored entries keep their first times
+    _cache_file(fresh, "jit_new-e-cache", 10)
+    assert compiled_since(fresh, since) == ["jit_new"]
