@@ -9,6 +9,14 @@ once to compile and warm up, then reports the median of ``--repeats`` timed runs
 ``block_until_ready``). The floor beside each row: every physics substep reads and writes each
 env's ``mjx.Data`` once, at the copy bandwidth measured at the start. Writes a JSON with the
 device, versions, date and commit to ``--out``.
+
+``--profile DIR`` also traces each row (after the timed runs) and splits its kernels and kernel
+time by the stages mujoco.mjx names with ``jax.named_scope`` (``MJX_STAGES``), beside the
+optimised HLO's census of the same stages (``experiments.bench.attribute``): which part of a
+physics step a slow task waits on. On a CPU only the census is filled (no device trace).
+
+    python -m experiments.bench.envs --tasks hands_over --sizes 4096 --steps 20 --repeats 3 \
+        --profile $OUT/etrace
 """
 
 from __future__ import annotations
@@ -27,6 +35,18 @@ import mujoco
 
 import envs_mjx
 from experiments.bench import copy_bandwidth, provenance
+from experiments.bench.attribute import attribute_dir
+from experiments.bench.hlo import census
+from experiments.bench.trace import trace_calls
+
+MJX_STAGES = ("fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve",
+              "euler", "implicit", "rungekutta4")
+"""The stages of a physics step that ``mujoco.mjx._src.forward`` traces in ``jax.named_scope``s
+(collision and the constraint rows are inside ``fwd_position``); the env's own code around
+them (actions, rewards, observations, auto-reset) counts as ``other``."""
+
+PROFILED_RUNS = 3
+"""Rollouts traced per row under ``--profile``; the figures are per rollout (``--steps``)."""
 
 
 def _parse_value(text: str) -> Any:
@@ -62,8 +82,21 @@ def data_bytes_per_env(data, batch: int) -> int:
     return sum(int(x.nbytes) for x in leaves) // batch
 
 
+def profile_rollout(rollout, state, key, directory: str) -> dict:
+    """Kernels and kernel time per rollout by MJX stage (a trace of ``PROFILED_RUNS``
+    rollouts), the top kernels, and the optimised HLO's instruction census by stage."""
+    hlo = rollout.lower(state, key).compile().as_text()
+    os.makedirs(directory, exist_ok=True)
+    with open(os.path.join(directory, "rollout.hlo.txt"), "w") as f:
+        f.write(hlo)
+    _, summary = trace_calls(lambda carry: (rollout(*carry)[0], carry[1]), (state, key),
+                             PROFILED_RUNS, directory, top=25)
+    stages = attribute_dir(directory, PROFILED_RUNS, MJX_STAGES)["kernels"]
+    return {"summary": summary, "stages": stages, "census": census(hlo, MJX_STAGES)}
+
+
 def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict,
-              bandwidth: float) -> dict:
+              bandwidth: float, profile_dir: str | None = None) -> dict:
     env = envs_mjx.make(task, **overrides)
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     rollout = make_rollout(env, batch, steps)
@@ -80,7 +113,11 @@ def bench_one(task: str, batch: int, steps: int, repeats: int, overrides: dict,
     data_bytes = data_bytes_per_env(state.data, batch)
     # Floor: every substep reads and writes each env's mjx.Data once at the measured rate.
     floor_s = 2 * env.n_substeps * batch * data_bytes / bandwidth
+    profile = ({"profile": profile_rollout(rollout, state, jax.random.PRNGKey(2),
+                                           os.path.join(profile_dir, f"{task}_{batch}"))}
+               if profile_dir else {})
     return {
+        **profile,
         "task": task,
         "batch": batch,
         "num_agents": env.num_agents,
@@ -127,6 +164,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="config override for every task, e.g. solver_iterations=2")
     p.add_argument("--out", default="experiments/results/bench_envs.json")
+    p.add_argument("--profile", metavar="DIR", default=None,
+                   help="also trace each row into DIR/<task>_<batch> and split its kernels "
+                        "by MJX stage (MJX_STAGES)")
     args = p.parse_args(argv)
 
     tasks = [t for t in args.tasks.split(",") if t]
@@ -156,12 +196,17 @@ def main(argv: list[str] | None = None) -> dict:
     }
     for task in tasks:
         for batch in sizes:
-            r = bench_one(task, batch, args.steps, args.repeats, overrides, bandwidth)
+            r = bench_one(task, batch, args.steps, args.repeats, overrides, bandwidth,
+                          args.profile)
             report["results"].append(r)
             print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
                   f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
                   f"{r['memory_floor_ms_per_batched_step']:9.3f} "
                   f"{r['first_call_s']:9.1f}", flush=True)
+            if "profile" in r:
+                print(f"  by stage per rollout: {json.dumps(r['profile']['stages'])}\n"
+                      f"  HLO census per rollout: {json.dumps(r['profile']['census'])}",
+                      flush=True)
             if args.out:  # after every row: a run cut by its call's time limit keeps rows
                 os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
                 with open(args.out, "w") as f:
