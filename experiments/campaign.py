@@ -208,11 +208,10 @@ def _cache_parts(paths: Sequence[str], max_bytes: int, part_bytes: int) -> list[
         size = os.path.getsize(path)
         if sum(sizes) + size > max_bytes or size > part_bytes:
             continue
-        fit = next((k for k, used in enumerate(sizes) if used + size <= part_bytes), None)
-        if fit is None:
+        fit = next((k for k, used in enumerate(sizes) if used + size <= part_bytes), len(parts))
+        if fit == len(parts):
             parts.append([])
             sizes.append(0)
-            fit = len(parts) - 1
         parts[fit].append(path)
         sizes[fit] += size
     return parts

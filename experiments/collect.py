@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import csv
 import glob
-import gzip
 import io
 import json
 import lzma
@@ -52,17 +51,10 @@ def read_text(path: str) -> str:
 
 
 def csv_bytes(text: str, path: str) -> bytes:
-    """``text`` reformatted, as the bytes of ``path``: xz- or gzip-compressed where ``path``
-    ends so, without a time stamp (the same numbers give the same file)."""
+    """``text`` reformatted, as the bytes of ``path``: xz-compressed where ``path`` ends in
+    ``.xz`` (xz writes no time stamp: the same numbers give the same file)."""
     data = reformatted(text).encode()
-    if path.endswith(".xz"):
-        return lzma.compress(data, preset=XZ_PRESET)
-    if not path.endswith(".gz"):
-        return data
-    out = io.BytesIO()  # the header names the file, as GzipFile on an open file does
-    with gzip.GzipFile(os.path.basename(path), "wb", fileobj=out, mtime=0) as f:
-        f.write(data)
-    return out.getvalue()
+    return lzma.compress(data, preset=XZ_PRESET) if path.endswith(".xz") else data
 
 
 def write_csv(text: str, path: str) -> None:
