@@ -2,6 +2,8 @@
 
     python -m experiments.bench.envs                       # defaults: CPU-sized or GPU-sized
     python -m experiments.bench.envs --tasks gate --sizes 1024,4096 --set solver_iterations=2
+    python -m experiments.bench.envs --tasks hands_over --sizes 4096 --variant ls_iterations=6 \
+        --variant ls_iterations=3      # an A/B: the variants' rows alternate in one process
 
 Each measurement jits ``lax.scan`` over ``--steps`` control steps of ``vmap(env.step)`` (the
 auto-reset env, random actions drawn inside the scan, so nothing leaves the device), runs it
@@ -54,6 +56,18 @@ def _parse_value(text: str) -> Any:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
         return text
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["a=1", "b=x,c=2.5"]`` -> ``{"a": 1, "b": "x", "c": 2.5}`` (values as Python literals
+    where they parse, else strings)."""
+    overrides = {}
+    for item in (part for text in items for part in text.split(",") if part):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"an override is NAME=VALUE, got {item!r}")
+        overrides[name] = _parse_value(value)
+    return overrides
 
 
 def make_rollout(env, batch: int, steps: int):
@@ -163,6 +177,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=5, help="timed runs (median reported)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="config override for every task, e.g. solver_iterations=2")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME=VALUE[,...]",
+                   help="a variant's overrides on top of --set; with several, each task and "
+                        "size runs every variant in turn (an A/B in one process)")
     p.add_argument("--out", default="experiments/results/bench_envs.json")
     p.add_argument("--profile", metavar="DIR", default=None,
                    help="also trace each row into DIR/<task>_<batch> and split its kernels "
@@ -174,10 +191,8 @@ def main(argv: list[str] | None = None) -> dict:
         if t not in envs_mjx.TASKS:
             raise SystemExit(f"unknown task {t!r}; valid: {list(envs_mjx.TASKS)}")
     sizes = [int(s) for s in args.sizes.split(",") if s]
-    overrides = {}
-    for item in args.set:
-        name, _, value = item.partition("=")
-        overrides[name] = _parse_value(value)
+    common = parse_overrides(args.set)
+    variants = [{**common, **parse_overrides([v])} for v in args.variant] or [common]
 
     dev = jax.devices()[0]
     header = f"{'task':10s} {'batch':>6s} {'env steps/s':>12s} {'agent steps/s':>14s} " \
@@ -194,23 +209,27 @@ def main(argv: list[str] | None = None) -> dict:
         "copy_bandwidth_bytes_per_s": bandwidth,
         "results": [],
     }
-    for task in tasks:
-        for batch in sizes:
-            r = bench_one(task, batch, args.steps, args.repeats, overrides, bandwidth,
-                          args.profile)
-            report["results"].append(r)
-            print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
-                  f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
-                  f"{r['memory_floor_ms_per_batched_step']:9.3f} "
-                  f"{r['first_call_s']:9.1f}", flush=True)
-            if "profile" in r:
-                print(f"  by stage per rollout: {json.dumps(r['profile']['stages'])}\n"
-                      f"  HLO census per rollout: {json.dumps(r['profile']['census'])}",
-                      flush=True)
-            if args.out:  # after every row: a run cut by its call's time limit keeps rows
-                os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-                with open(args.out, "w") as f:
-                    json.dump(report, f, indent=2)
+    rows = [(task, batch, i) for task in tasks for batch in sizes for i in range(len(variants))]
+    for task, batch, i in rows:
+        overrides = variants[i]
+        profile_dir = (os.path.join(args.profile, f"v{i}") if args.profile and len(variants) > 1
+                       else args.profile)
+        r = bench_one(task, batch, args.steps, args.repeats, overrides, bandwidth, profile_dir)
+        report["results"].append(r)
+        label = ",".join(f"{k}={v}" for k, v in overrides.items()
+                         if k not in common or common[k] != v)
+        print(f"{task:10s} {batch:6d} {r['env_steps_per_s']:12.0f} "
+              f"{r['agent_steps_per_s']:14.0f} {r['ms_per_batched_step']:9.2f} "
+              f"{r['memory_floor_ms_per_batched_step']:9.3f} "
+              f"{r['first_call_s']:9.1f} {label}", flush=True)
+        if "profile" in r:
+            print(f"  by stage per rollout: {json.dumps(r['profile']['stages'])}\n"
+                  f"  HLO census per rollout: {json.dumps(r['profile']['census'])}",
+                  flush=True)
+        if args.out:  # after every row: a run cut by its call's time limit keeps rows
+            os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+            with open(args.out, "w") as f:
+                json.dump(report, f, indent=2)
     if args.out:
         print(f"wrote {args.out}")
     return report
