@@ -18,7 +18,7 @@ default 50:20, Newton, is converged), and at every step also steps each capped s
 Why it matters on a GPU: under ``vmap`` MJX's line search (a ``scan`` over ``ls_iterations`` with
 a ``cond`` inside) becomes a ``select`` and always runs every iteration, and the Newton
 ``while_loop`` runs until the slowest env of the batch has converged, so the caps set the
-solver's kernel count whatever the envs need (docs/PERFORMANCE.md, "The hands' solver").
+solver's kernel count whatever the envs need (docs/PERFORMANCE.md, "Forty-seventh session").
 Writes a JSON with the provenance to ``--out``.
 """
 
