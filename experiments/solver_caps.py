@@ -103,11 +103,13 @@ def make_compare(task: str, envs: int, steps: int, reference: Cap, caps: list[Ca
 
 def summarise(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """Each error's quantiles (``QUANTILES``) over every (step, env) pair, and for the velocity
-    error the share of pairs above 1% and 10%."""
+    error the share of pairs it changes at all (where a cap can matter: contacts) and the
+    shares above 1% and 10%."""
     out = {name: {f"q{q:g}": float(np.quantile(v, q)) for q in QUANTILES}
            for name, v in errors.items()}
     rel = errors["dqvel_rel"]
-    out["dqvel_rel"].update(above_1pct=float(np.mean(rel > 0.01)),
+    out["dqvel_rel"].update(changed=float(np.mean(rel > 0)),
+                            above_1pct=float(np.mean(rel > 0.01)),
                             above_10pct=float(np.mean(rel > 0.1)))
     return out
 
@@ -134,16 +136,16 @@ def main(argv: list[str] | None = None) -> dict:
               **provenance(), "task": args.task, "envs": args.envs, "steps": args.steps,
               "reference": args.reference, "caps": {}}
     print(f"{args.task}: {args.envs} envs x {args.steps} steps against {args.reference}")
-    print(f"{'cap':>6s} {'dv/dv median':>13s} {'p99':>9s} {'max':>9s} {'>1%':>7s} {'>10%':>7s}"
-          f" {'qpos max':>9s} {'reward p99':>11s}")
+    print(f"{'cap':>7s} {'dv/dv median':>13s} {'p99':>9s} {'max':>9s} {'>0':>7s} {'>1%':>7s}"
+          f" {'>10%':>7s} {'qpos max':>9s} {'reward p99':>11s}")
     for cap in caps:
         s = summarise({k: np.asarray(v) for k, v in errors[cap].items()})
         name = str(cap)
         report["caps"][name] = s
         rel = s["dqvel_rel"]
-        print(f"{name:>6s} {rel['q0.5']:13.2e} {rel['q0.99']:9.2e} {rel['q1']:9.2e}"
-              f" {rel['above_1pct']:7.3f} {rel['above_10pct']:7.3f} {s['qpos_max']['q1']:9.2e}"
-              f" {s['reward_abs']['q0.99']:11.2e}")
+        print(f"{name:>7s} {rel['q0.5']:13.2e} {rel['q0.99']:9.2e} {rel['q1']:9.2e}"
+              f" {rel['changed']:7.4f} {rel['above_1pct']:7.3f} {rel['above_10pct']:7.3f}"
+              f" {s['qpos_max']['q1']:9.2e} {s['reward_abs']['q0.99']:11.2e}")
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)
     print(f"wrote {args.out}")

@@ -38,6 +38,7 @@ def test_summarise_gives_quantiles_and_the_share_above_one_and_ten_percent():
     rel = np.array([[0.0, 0.005], [0.05, 0.5]])
     s = summarise({"dqvel_rel": rel, "qpos_max": rel, "reward_abs": rel})
     assert s["dqvel_rel"]["q1"] == 0.5
+    assert s["dqvel_rel"]["changed"] == 0.75
     assert s["dqvel_rel"]["above_1pct"] == 0.5 and s["dqvel_rel"]["above_10pct"] == 0.25
 
 
