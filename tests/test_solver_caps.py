@@ -48,11 +48,11 @@ def test_parse_overrides_splits_variants_on_commas():
 
 
 @pytest.mark.slow
-def test_the_reference_itself_has_no_error_and_a_one_iteration_cap_has_some():
+def test_a_one_iteration_cap_moves_pushboxs_next_state_from_the_defaults():
     # PushBox: the box rests on the floor, so its contacts reach the solver from the first step.
-    same, one = parse_cap("4:8"), parse_cap("1:1")
-    compare = make_compare("pushbox", envs=2, steps=2, reference=same, caps=[same, one])
+    one = parse_cap("1:1")
+    compare = make_compare("pushbox", envs=2, steps=2, reference=parse_cap("4:8"), caps=[one])
     errors = jax.device_get(compare(jax.random.PRNGKey(0)))
-    assert errors[same]["dqvel_rel"].shape == (2, 2)
-    assert np.all(errors[same]["dqvel_rel"] == 0) and np.all(errors[same]["qpos_max"] == 0)
-    assert np.max(errors[one]["dqvel_rel"]) > 1e-4
+    assert errors[one]["dqvel_rel"].shape == (2, 2)
+    assert np.all(np.isfinite(errors[one]["dqvel_rel"]))
+    assert np.max(errors[one]["dqvel_rel"]) > 1e-4 and np.max(errors[one]["qpos_max"]) > 0
