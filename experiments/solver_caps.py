@@ -2,9 +2,12 @@
 
     python -m experiments.solver_caps --task hands_over --envs 64 --steps 100 --caps 4:6 4:3 4:2 2:3
     python -m experiments.solver_caps --task hands_over --caps 4:6 cg:8:6 cg:16:6   # CG for Newton
+    python -m experiments.solver_caps --task gate --reference 4:8 --caps 4:3 --action-mean 1 0 0 \
+        --action-noise 0.5       # robots driven into the wall and each other: contacts at stake
 
-Rolls ``--envs`` auto-reset environments out for ``--steps`` control steps with uniform random
-actions under the reference solver (``--reference``, ``[solver:]iterations:ls_iterations``; the
+Rolls ``--envs`` auto-reset environments out for ``--steps`` control steps with random actions
+(uniform in [-1, 1], or ``--action-mean`` plus uniform ``±--action-noise``, clipped) under the
+reference solver (``--reference``, ``[solver:]iterations:ls_iterations``; the
 default 50:20, Newton, is converged), and at every step also steps each capped solver
 (``--caps``, the same form; ``cg:`` for conjugate gradients) from the
 *same* state with the same action. The one-step errors against the reference, over all
@@ -74,8 +77,11 @@ def one_step_errors(before, ref, cap) -> dict[str, jax.Array]:
     }
 
 
-def make_compare(task: str, envs: int, steps: int, reference: Cap, caps: list[Cap]):
-    """A jitted ``key -> {cap: {error: (steps, envs)}}`` over one reference rollout."""
+def make_compare(task: str, envs: int, steps: int, reference: Cap, caps: list[Cap],
+                 action_mean: tuple[float, ...] = (0.0,), action_noise: float = 1.0):
+    """A jitted ``key -> {cap: {error: (steps, envs)}}`` over one reference rollout whose
+    actions are ``clip(action_mean + U(-action_noise, action_noise))`` (``action_mean``
+    broadcast over the action's last axis: one value per action component, or one for all)."""
     def build(cap: Cap):
         return envs_mjx.make(task, solver=cap.solver, solver_iterations=cap.iterations,
                              ls_iterations=cap.ls_iterations)
@@ -84,9 +90,11 @@ def make_compare(task: str, envs: int, steps: int, reference: Cap, caps: list[Ca
     cap_steps = {cap: jax.vmap(build(cap).step) for cap in caps}
     ref_step = jax.vmap(ref_env.step)
     shape = (envs, ref_env.num_agents, ref_env.action_size)
+    mean = jnp.broadcast_to(jnp.asarray(action_mean, jnp.float32), shape[-1:])
 
     def body(state, key):
-        action = jax.random.uniform(key, shape, minval=-1.0, maxval=1.0)
+        noise = jax.random.uniform(key, shape, minval=-action_noise, maxval=action_noise)
+        action = jnp.clip(mean + noise, -1.0, 1.0)
         ref = ref_step(state, action)
         errors = {cap: one_step_errors(state, ref, step(state, action))
                   for cap, step in cap_steps.items()}
@@ -122,6 +130,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--reference", default="50:20",
                    help="[SOLVER:]ITERATIONS:LS_ITERATIONS, converged")
     p.add_argument("--caps", nargs="+", default=["4:6", "4:3", "4:2", "2:3"])
+    p.add_argument("--action-mean", type=float, nargs="+", default=[0.0],
+                   help="per action component (or one for all); e.g. 1 0 0 drives a "
+                        "quadruped forward")
+    p.add_argument("--action-noise", type=float, default=1.0,
+                   help="half-width of the uniform noise around --action-mean")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="experiments/results/solver_caps.json")
     args = p.parse_args(argv)
@@ -130,11 +143,13 @@ def main(argv: list[str] | None = None) -> dict:
     envs_mjx.use_task_xla_flags(args.task)
     reference, caps = parse_cap(args.reference), [parse_cap(c) for c in args.caps]
 
-    compare = make_compare(args.task, args.envs, args.steps, reference, caps)
+    compare = make_compare(args.task, args.envs, args.steps, reference, caps,
+                           tuple(args.action_mean), args.action_noise)
     errors = jax.device_get(compare(jax.random.PRNGKey(args.seed)))
     report = {"experiment": "one-step error of capped MJX solvers against a converged one",
               **provenance(), "task": args.task, "envs": args.envs, "steps": args.steps,
-              "reference": args.reference, "caps": {}}
+              "reference": args.reference, "action_mean": args.action_mean,
+              "action_noise": args.action_noise, "caps": {}}
     print(f"{args.task}: {args.envs} envs x {args.steps} steps against {args.reference}")
     print(f"{'cap':>7s} {'dv/dv median':>13s} {'p99':>9s} {'max':>9s} {'>0':>7s} {'>1%':>7s}"
           f" {'>10%':>7s} {'qpos max':>9s} {'reward p99':>11s}")
