@@ -72,8 +72,11 @@ class EnvConfig:
     solver_iterations: int = 4
     """Newton iterations per substep (upper bound; it stops at convergence). With 1-2 the
     robots pushing the PushBox box felt ~3x too much friction (unconverged solution)."""
-    ls_iterations: int = 8
-    """Line-search iterations per solver iteration."""
+    ls_iterations: int = 4
+    """Line-search iterations per solver iteration. Under ``vmap`` MJX runs every one of them
+    (a ``cond`` in a ``scan`` becomes a ``select``); 4 give 8's next state to the bit on Gate
+    and Shepherd and change < 0.5% of PushBox's (step, env) pairs, none by 1% of the step's
+    velocity change (``experiments.solver_caps``), for a 15-21% faster step on a CPU."""
     ego_centric: bool = True
     """Express observations in each agent's own frame (paper App. C: sim-to-real)."""
     randomize: bool = True
