@@ -1,11 +1,12 @@
-"""The env benchmark's memory floor (the bytes of one env's physics state) and its profile."""
+"""The env benchmark's memory floor (the bytes of one env's physics state), its profile and its
+overrides."""
 
 import os
 
 import jax
 import jax.numpy as jnp
 
-from experiments.bench.envs import data_bytes_per_env, profile_rollout
+from experiments.bench.envs import data_bytes_per_env, parse_overrides, profile_rollout
 
 
 def test_data_bytes_per_env_counts_every_array_leaf_once_per_env():
@@ -30,3 +31,8 @@ def test_a_profiled_rollout_counts_its_instructions_by_mjx_stage(tmp_path):
     assert out["census"]["solve"] >= 4  # the loop's body, every trip counted
     assert os.path.exists(tmp_path / "rollout.hlo.txt")
     assert out["stages"] == {}  # no device trace on a CPU: only the census is filled
+
+
+def test_parse_overrides_splits_variants_on_top_level_commas():
+    assert parse_overrides(["ls_iterations=3,solver=cg", "n=2.5,box_mass_range=(5.0, 7.0)"]) == {
+        "ls_iterations": 3, "solver": "cg", "n": 2.5, "box_mass_range": (5.0, 7.0)}

@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.bench.envs import parse_overrides
 from experiments.solver_caps import make_compare, one_step_errors, parse_cap, summarise
 
 
@@ -40,11 +39,6 @@ def test_summarise_gives_quantiles_and_the_share_above_one_and_ten_percent():
     assert s["dqvel_rel"]["q1"] == 0.5
     assert s["dqvel_rel"]["changed"] == 0.75
     assert s["dqvel_rel"]["above_1pct"] == 0.5 and s["dqvel_rel"]["above_10pct"] == 0.25
-
-
-def test_parse_overrides_splits_variants_on_commas():
-    assert parse_overrides(["ls_iterations=3,solver=cg", "n=2.5"]) == {
-        "ls_iterations": 3, "solver": "cg", "n": 2.5}
 
 
 @pytest.mark.slow

@@ -58,11 +58,22 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def _split_top_level(text: str) -> list[str]:
+    """``"a=1,b=(2, 3)"`` -> ``["a=1", "b=(2, 3)"]``: commas inside brackets stay."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += (ch in "([{") - (ch in ")]}")
+        if ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    return [*parts, text[start:]]
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["a=1", "b=x,c=2.5"]`` -> ``{"a": 1, "b": "x", "c": 2.5}`` (values as Python literals
-    where they parse, else strings)."""
+    """``["a=1", "b=x,c=(2.5, 3)"]`` -> ``{"a": 1, "b": "x", "c": (2.5, 3)}`` (values as Python
+    literals where they parse, else strings)."""
     overrides = {}
-    for item in (part for text in items for part in text.split(",") if part):
+    for item in (part for text in items for part in _split_top_level(text) if part):
         name, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"an override is NAME=VALUE, got {item!r}")
