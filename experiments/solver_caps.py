@@ -124,7 +124,7 @@ def summarise(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--task", default="hands_over", help=f"one of {list(envs_mjx.TASKS)}")
+    p.add_argument("--task", default="hands_over", choices=list(envs_mjx.TASKS))
     p.add_argument("--envs", type=int, default=64)
     p.add_argument("--steps", type=int, default=100, help="control steps of the reference rollout")
     p.add_argument("--reference", default="50:20",
@@ -138,9 +138,6 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="experiments/results/solver_caps.json")
     args = p.parse_args(argv)
-    if args.task not in envs_mjx.TASKS:
-        raise SystemExit(f"unknown task {args.task!r}; valid: {list(envs_mjx.TASKS)}")
-    envs_mjx.use_task_xla_flags(args.task)
     reference, caps = parse_cap(args.reference), [parse_cap(c) for c in args.caps]
 
     compare = make_compare(args.task, args.envs, args.steps, reference, caps,
